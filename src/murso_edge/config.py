@@ -1,0 +1,79 @@
+"""Loading YAML recipes into typed (pydantic) configs, with one-line errors naming the file and the field.
+
+A recipe is user input: an unknown key, a wrong type or a missing file must say which file, which field path and
+what was expected, so that a CI log line is enough to fix it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+from pydantic import BaseModel, ValidationError
+
+from murso_edge.errors import UserError
+
+T = TypeVar("T", bound=BaseModel)
+
+
+def _format_validation(path: Path | str, err: ValidationError) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"]) or "<root>"
+    kind = first["type"]
+    if kind == "extra_forbidden":
+        what = "unknown key"
+    elif kind == "missing":
+        what = "required field missing"
+    else:
+        what = f"{first['msg']} (got {first.get('input')!r})"
+    more = f" (+{len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
+    return f"{path}: field '{loc}': {what}{more}"
+
+
+def read_yaml(path: Path | str) -> dict[str, Any]:
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"{p}: file not found")
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark is not None else ""
+        raise UserError(f"{p}: not valid YAML{where}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise UserError(f"{p}: expected a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> dict[str, Any]:
+    """Apply ``a.b.c=value`` overrides (value parsed as YAML) to a nested dict, in place."""
+    for item in overrides:
+        if "=" not in item:
+            raise UserError(f"--set {item!r}: expected FIELD.PATH=VALUE")
+        key, raw = item.split("=", 1)
+        parts = [k for k in key.strip().split(".") if k]
+        if not parts:
+            raise UserError(f"--set {item!r}: empty field path")
+        node = data
+        for part in parts[:-1]:
+            child = node.get(part)
+            if child is None:
+                child = node[part] = {}
+            if not isinstance(child, dict):
+                raise UserError(f"{source}: field '{key}': cannot set inside a non-mapping value")
+            node = child
+        node[parts[-1]] = yaml.safe_load(raw)
+    return data
+
+
+def load_config(model: type[T], path: Path | str, overrides: list[str] | None = None) -> T:
+    """Parse the YAML file at ``path`` (plus ``--set`` overrides) into ``model``, or raise :class:`UserError`."""
+    data = apply_overrides(read_yaml(path), overrides or [], str(path))
+    try:
+        cfg = model.model_validate(data, context={"base_dir": Path(path).resolve().parent})
+    except ValidationError as err:
+        raise UserError(_format_validation(path, err)) from None
+    return cfg

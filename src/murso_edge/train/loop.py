@@ -1,0 +1,272 @@
+"""Float training of Mobile-URSONet: unattended, resumable, with periodic atomic checkpoints and a metrics log.
+
+Images are a pure function of (seed, index) (synthetic) or of (seed, epoch, index) (SPEED), so the training stream
+is fully described by the number of images already seen: resuming from ``last.pt`` restores weights, optimiser
+state, the step counter and the torch RNG, and continues with the next image index, giving the same weights as an
+uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from murso_edge.data.augment import augment
+from murso_edge.data.geometry import Camera
+from murso_edge.data.preprocess import to_input
+from murso_edge.data.synthetic import SyntheticDataset
+from murso_edge.errors import UserError
+from murso_edge.evaluate import evaluate_predictor
+from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing, atomic_torch_save, checkpoint_dict, save_checkpoint
+from murso_edge.model.ursonet import MobileURSONet, encode_position
+from murso_edge.train.losses import orientation_loss, position_loss
+from murso_edge.train.recipe import TrainRecipe
+
+
+class TrainStream(Dataset):
+    """Index i -> (input tensor, q, t) of the i-th training image, augmented with an RNG seeded by (seed, i)."""
+
+    def __init__(self, recipe: TrainRecipe, pre: Preprocessing, base: Any, base_camera: Camera) -> None:
+        self.recipe, self.pre, self.base, self.cam = recipe, pre, base, base_camera
+
+    def __len__(self) -> int:
+        return self.recipe.total_images
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        r = self.recipe
+        if isinstance(self.base, SyntheticDataset):
+            s = self.base[i]
+        else:  # a finite labelled dataset: a fresh seeded permutation each pass
+            n = len(self.base)
+            perm = np.random.default_rng([r.seed, i // n]).permutation(n)
+            s = self.base[int(perm[i % n])]
+        rng = np.random.default_rng([r.seed, i, 7])
+        img, q, t = augment(s.image, s.q, s.t, self.cam, r.data.augment, rng)
+        return (
+            torch.from_numpy(to_input(img, self.pre)),
+            torch.from_numpy(np.asarray(q, np.float32)),
+            torch.from_numpy(np.asarray(t, np.float32)),
+        )
+
+
+def lr_at(recipe: TrainRecipe, images_seen: int) -> float:
+    """Learning rate as a pure function of progress (no scheduler state to save)."""
+    o = recipe.optim
+    if o.warmup_images and images_seen < o.warmup_images:
+        return o.lr * (images_seen + recipe.batch_size) / o.warmup_images
+    frac = images_seen / recipe.total_images
+    if o.schedule == "constant":
+        return o.lr
+    if o.schedule == "step":
+        return o.lr * o.gamma ** sum(frac >= m for m in o.milestones)
+    span = max(1, recipe.total_images - o.warmup_images)
+    prog = min(1.0, (images_seen - o.warmup_images) / span)
+    return o.lr * (o.min_lr_ratio + (1 - o.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * prog)))
+
+
+def _worker_init(_: int) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+def build_data(recipe: TrainRecipe) -> tuple[Any, Camera, Any]:
+    w, h = recipe.data.input_size
+    if recipe.data.source == "synthetic":
+        cam = Camera.speed().resized(w, h)
+        train = SyntheticDataset(recipe.data.train_seed, recipe.total_images, cam, recipe.data.scene)
+        val = SyntheticDataset(recipe.data.val_seed, recipe.data.val_images, cam, recipe.data.scene)
+        return train, cam, val
+    from murso_edge.data.speed import SpeedDataset, split_train_val
+
+    full = SpeedDataset(recipe.data.root, "train")  # type: ignore[arg-type]
+    train, val = split_train_val(full, recipe.seed)
+    return train, full.camera, val
+
+
+def _make_model(recipe: TrainRecipe) -> MobileURSONet:
+    m = recipe.model
+    model = MobileURSONet(m.bins, m.width_mult, m.dropout, m.position_encoding)
+    # Start the position head at the typical distance, so early steps learn direction, not scale.
+    with torch.no_grad():
+        model.pos[0].weight.mul_(0.01)
+        prior = torch.tensor([[0.0, 0.0, recipe.data.scene.distance_median]])
+        model.pos[0].bias.copy_(encode_position(prior, m.position_encoding)[0])
+    return model
+
+
+def train(recipe: TrainRecipe, resume: bool = False, max_images: int | None = None) -> Path:
+    """Train per ``recipe``; returns the path of the final checkpoint (``model.pt`` in ``out_dir``).
+
+    ``max_images`` stops early (after that many images in total) with a resumable ``last.pt``, for tests and
+    for chopping a long run into pieces.
+    """
+    out = Path(recipe.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    threads = recipe.threads or os.cpu_count() or 1
+    torch.set_num_threads(threads)
+    torch.manual_seed(recipe.seed)
+    device = "cuda" if recipe.device in ("auto", "cuda") and torch.cuda.is_available() else "cpu"
+    if recipe.device == "cuda" and device != "cuda":
+        raise UserError("recipe field 'device': cuda was asked for but no CUDA device is available")
+
+    w, h = recipe.data.input_size
+    pre = Preprocessing(input_width=w, input_height=h)
+    train_base, cam, val_data = build_data(recipe)
+    model = _make_model(recipe).to(device)
+    mem = torch.channels_last if recipe.channels_last else torch.contiguous_format
+    model = model.to(memory_format=mem)
+    params_decay = [p for n, p in model.named_parameters() if p.ndim > 1]
+    params_no = [p for n, p in model.named_parameters() if p.ndim <= 1]
+    groups = [{"params": params_decay, "weight_decay": recipe.optim.weight_decay},
+              {"params": params_no, "weight_decay": 0.0}]
+    if recipe.optim.name == "sgd":
+        opt: torch.optim.Optimizer = torch.optim.SGD(groups, lr=recipe.optim.lr, momentum=recipe.optim.momentum)
+    else:
+        opt = torch.optim.AdamW(groups, lr=recipe.optim.lr)
+
+    state: dict[str, Any] = {"images_seen": 0, "log": [], "wall_s": 0.0}
+    last = out / "last.pt"
+    if resume:
+        if not last.is_file():
+            raise UserError(f"{last}: no checkpoint to resume from")
+        ck = torch.load(last, map_location="cpu", weights_only=True)
+        model.load_state_dict(ck["state_dict"])
+        opt.load_state_dict(ck["train_state"]["optimizer"])
+        torch.set_rng_state(ck["train_state"]["torch_rng"])
+        state = {k: ck["train_state"][k] for k in ("images_seen", "log", "wall_s")}
+
+    h_bins = torch.from_numpy(model.bins.quaternions).float().to(device) if model.bins is not None else None
+    meta = CheckpointMeta(model=model.config, preprocessing=pre, training={})
+    stop_at = min(recipe.total_images, max_images or recipe.total_images)
+    start = state["images_seen"]
+    bsz = recipe.batch_size
+    n_steps = (stop_at - start) // bsz
+    loader = DataLoader(
+        TrainStream(recipe, pre, train_base, cam),
+        batch_size=bsz,
+        sampler=range(start, start + n_steps * bsz),
+        num_workers=recipe.data.workers,
+        worker_init_fn=_worker_init if recipe.data.workers else None,
+        prefetch_factor=4 if recipe.data.workers else None,
+        persistent_workers=False,
+    )
+
+    def checkpoint(path: Path) -> None:
+        meta.training = _training_meta(recipe, state)
+        ck = checkpoint_dict(model, meta)
+        ck["train_state"] = {
+            "optimizer": opt.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            **{k: state[k] for k in ("images_seen", "log", "wall_s")},
+        }
+        atomic_torch_save(ck, path)
+
+    run_loss = {"ori": 0.0, "pos": 0.0, "n": 0}
+    t0 = time.time()
+    wall0 = state["wall_s"]
+    bar = tqdm(total=stop_at, initial=start, unit="img", desc="train", mininterval=30 if not _tty() else 0.5)
+    model.train()
+    for x, q, t in loader:
+        x, q, t = x.to(device, memory_format=mem), q.to(device), t.to(device)
+        lr = lr_at(recipe, state["images_seen"])
+        for g in opt.param_groups:
+            g["lr"] = lr
+        pos_out, ori_out = model(x)
+        l_pos = position_loss(pos_out, t, recipe.model.position_encoding)
+        l_ori = orientation_loss(ori_out, q, t, model, h_bins)
+        loss = recipe.beta * l_ori + l_pos
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if recipe.optim.grad_clip:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), recipe.optim.grad_clip)
+        opt.step()
+        before = state["images_seen"]
+        state["images_seen"] += bsz
+        state["wall_s"] = wall0 + time.time() - t0
+        run_loss["ori"] += l_ori.item() * bsz
+        run_loss["pos"] += l_pos.item() * bsz
+        run_loss["n"] += bsz
+        bar.update(bsz)
+        seen = state["images_seen"]
+        crossed = lambda every: seen // every > before // every  # noqa: E731
+        if crossed(recipe.val_every_images) or seen >= recipe.total_images:
+            row = _validate(model, val_data, pre, device, recipe, state, run_loss, lr)
+            state["log"].append(row)
+            run_loss = {"ori": 0.0, "pos": 0.0, "n": 0}
+            _write_log(out, state["log"])
+            bar.write(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}))
+            model.train()
+        if crossed(recipe.checkpoint_every_images) or seen >= stop_at:
+            checkpoint(last)
+    bar.close()
+    if state["images_seen"] >= recipe.total_images:
+        meta.training = _training_meta(recipe, state)
+        save_checkpoint(model.to(memory_format=torch.contiguous_format).cpu(), meta, out / "model.pt")
+        return out / "model.pt"
+    return last
+
+
+def _tty() -> bool:
+    import sys
+
+    return sys.stderr.isatty()
+
+
+def _validate(model, val_data, pre, device, recipe, state, run_loss, lr) -> dict[str, Any]:
+    from murso_edge.evaluate import torch_predictor
+
+    model.eval()
+    res, _ = evaluate_predictor(torch_predictor(model, device), val_data, pre, batch_size=64)
+    n = max(1, run_loss["n"])
+    return {
+        "images_seen": state["images_seen"],
+        "epoch": state["images_seen"] / recipe.epoch_images,
+        "wall_s": state["wall_s"],
+        "lr": lr,
+        "train_loss_ori": run_loss["ori"] / n,
+        "train_loss_pos": run_loss["pos"] / n,
+        "val_esa": res["esa"],
+        "val_e_q_deg": res["e_q_deg"],
+        "val_e_q_deg_median": res["e_q_deg_median"],
+        "val_e_t_rel": res["e_t_rel"],
+        "val_e_t_m": res["e_t_m"],
+    }
+
+
+def _write_log(out: Path, log: list[dict[str, Any]]) -> None:
+    if not log:
+        return
+    tmp = out / ".log.csv.tmp"
+    with tmp.open("w", newline="") as f:
+        wr = csv.DictWriter(f, fieldnames=list(log[0].keys()))
+        wr.writeheader()
+        wr.writerows(log)
+    os.replace(tmp, out / "log.csv")
+    tmpj = out / ".log.json.tmp"
+    tmpj.write_text(json.dumps(log, indent=1))
+    os.replace(tmpj, out / "log.json")
+
+
+def _training_meta(recipe: TrainRecipe, state: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "recipe": recipe.model_dump(mode="json"),
+        "images_seen": state["images_seen"],
+        "epochs": state["images_seen"] / recipe.epoch_images,
+        "wall_s": state["wall_s"],
+        "device": "cuda" if torch.cuda.is_available() and recipe.device != "cpu" else "cpu",
+        "threads": torch.get_num_threads(),
+        "torch": str(torch.__version__),
+        "data": f"{recipe.data.source} input {recipe.data.input_size[0]}x{recipe.data.input_size[1]}",
+    }

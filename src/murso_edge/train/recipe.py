@@ -1,0 +1,71 @@
+"""The training recipe schema (``recipes/train-*.yaml``)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from murso_edge.data.augment import AugmentSpec
+from murso_edge.data.synthetic import SPLIT_SEEDS, SceneSpec
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ModelSection(_Strict):
+    bins: int | None = Field(8, ge=2, le=64)
+    width_mult: float = 1.0
+    dropout: float = Field(0.2, ge=0, lt=1)
+    position_encoding: Literal["xyz", "uv_logz"] = "xyz"
+
+
+class DataSection(_Strict):
+    source: Literal["synthetic", "speed"] = "synthetic"
+    root: str | None = None  # SPEED root when source == speed
+    input_size: tuple[int, int] = (384, 240)  # W, H
+    scene: SceneSpec = SceneSpec()
+    train_seed: int = SPLIT_SEEDS["train"]
+    val_seed: int = SPLIT_SEEDS["val"]
+    val_images: int = Field(500, ge=1)
+    augment: AugmentSpec = AugmentSpec()
+    workers: int = Field(1, ge=0)
+
+    @model_validator(mode="after")
+    def _root_for_speed(self) -> DataSection:
+        if self.source == "speed" and not self.root:
+            raise ValueError("data.root is required when data.source is 'speed'")
+        return self
+
+
+class OptimSection(_Strict):
+    name: Literal["sgd", "adamw"] = "sgd"
+    lr: float = Field(0.01, gt=0)
+    momentum: float = 0.9
+    weight_decay: float = 0.0
+    schedule: Literal["step", "cosine", "constant"] = "step"
+    # step schedule: multiply lr by ``gamma`` at these fractions of training (paper: 30/50 and 45/50 epochs)
+    milestones: list[float] = [0.6, 0.9]
+    gamma: float = 0.1
+    warmup_images: int = Field(0, ge=0)
+    min_lr_ratio: float = Field(0.01, ge=0, le=1)
+    grad_clip: float | None = 5.0
+
+
+class TrainRecipe(_Strict):
+    name: str = "float"
+    seed: int = 0
+    out_dir: str = "runs/float"
+    model: ModelSection = ModelSection()
+    data: DataSection = DataSection()
+    optim: OptimSection = OptimSection()
+    batch_size: int = Field(32, ge=1)
+    total_images: int = Field(500_000, ge=1)
+    epoch_images: int = Field(10_200, ge=1)  # SPEED's 85 % train split: one "epoch" for logs
+    beta: float = Field(1.0, ge=0)
+    val_every_images: int = Field(20_000, ge=1)
+    checkpoint_every_images: int = Field(5_000, ge=1)
+    threads: int | None = None
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    channels_last: bool = True
