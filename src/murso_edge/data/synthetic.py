@@ -19,11 +19,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from murso_edge.data.geometry import TANGO_KEYPOINTS, Camera, project, quat_to_matrix
 
-BODY = ((-0.37, 0.37), (-0.285, 0.285), (0.0, 0.295))
+# The body's y extent follows keypoints 5-8 (bottom corners at y = -0.264 and 0.304: 0.568 m wide, offset by
+# 2 cm) rather than the rounded +-0.285 of the box description, so that every published keypoint is a corner.
+BODY = ((-0.37, 0.37), (-0.264, 0.304), (0.0, 0.295))
 PANEL = ((-0.37, 0.37), (-0.385, 0.385), (0.3115, 0.3215))
 ANTENNA_TIPS = np.array([[-0.5427, 0.4877, 0.2535], [0.5427, 0.4877, 0.2591], [0.305, -0.579, 0.2515]])
-# Rods leave the body's side faces (y = +-0.285) towards their tips; the bases are this project's choice.
-ANTENNA_BASES = np.array([[-0.30, 0.285, 0.2535], [0.30, 0.285, 0.2591], [0.305, -0.285, 0.2515]])
+# Rods leave the body's side faces towards their tips; the bases are this project's choice.
+ANTENNA_BASES = np.array([[-0.30, 0.304, 0.2535], [0.30, 0.304, 0.2591], [0.305, -0.264, 0.2515]])
 ANTENNA_DIAMETER_M = 0.02  # the reference gives 1-2 cm; the upper end keeps rods visible at low resolution
 PANEL_CELLS = (6, 8)  # grid lines across x and y of the panel's top face
 

@@ -161,6 +161,9 @@ def train(recipe: TrainRecipe, resume: bool = False, max_images: int | None = No
         worker_init_fn=_worker_init if recipe.data.workers else None,
         prefetch_factor=4 if recipe.data.workers else None,
         persistent_workers=False,
+        # A private generator: the loader draws a base seed when iterated, which must not advance the global RNG
+        # (dropout's), or a resumed run would diverge from an uninterrupted one.
+        generator=torch.Generator().manual_seed(recipe.seed),
     )
 
     def checkpoint(path: Path) -> None:

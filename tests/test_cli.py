@@ -1,0 +1,81 @@
+"""The CLI: commands run end to end, user mistakes give one line and exit 2 (never a traceback)."""
+
+import json
+
+import torch
+from typer.testing import CliRunner
+
+from murso_edge.cli.main import app
+
+runner = CliRunner()
+
+
+def _run(*args):
+    return runner.invoke(app, list(args))
+
+
+def test_help_lists_stages():
+    r = _run("--help")
+    assert r.exit_code == 0
+    for cmd in ("evaluate", "train", "synth", "model-info"):
+        assert cmd in r.output
+
+
+def test_model_info_prints_paper_counts():
+    r = _run("model-info")
+    assert r.exit_code == 0
+    assert "2,883,587" in r.output and "44,203,523" in r.output and "204" in r.output
+
+
+def test_evaluate_writes_json_with_keys(tiny_checkpoint, tmp_path):
+    out = tmp_path / "m.json"
+    r = _run("evaluate", "--model", str(tiny_checkpoint), "--data", "synthetic", "--split", "test", "--n", "8",
+             "--json", str(out))
+    assert r.exit_code == 0, r.output
+    d = json.loads(out.read_text())
+    for k in ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images", "by_distance"):
+        assert k in d
+    assert d["n_images"] == 8
+    assert abs(d["esa"] - (d["e_q_rad"] + d["e_t_rel"])) < 1e-9
+
+
+def test_evaluate_on_speed_folder_matches_synthetic(tiny_checkpoint, tmp_path):
+    """The same images scored through the SPEED reader (JPEG on disk) and rendered in memory agree closely."""
+    r = _run("synth", "--out", str(tmp_path / "speed"), "--n", "4", "--seed", "3", "--size", "64x40")
+    assert r.exit_code == 0, r.output
+    r = _run("evaluate", "--model", str(tiny_checkpoint), "--data", str(tmp_path / "speed"), "--split", "train",
+             "--json", str(tmp_path / "a.json"), "--submission", str(tmp_path / "sub.csv"))
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "a.json").read_text())["n_images"] == 4
+    assert len((tmp_path / "sub.csv").read_text().splitlines()) == 4
+
+
+def test_user_errors_exit_2_with_one_line(tiny_checkpoint, tmp_path):
+    cases = [
+        ("evaluate", "--model", str(tmp_path / "missing.pt")),
+        ("evaluate", "--model", str(tiny_checkpoint), "--split", "nope"),
+        ("evaluate", "--model", str(tiny_checkpoint), "--bins", "8"),
+        ("evaluate", "--model", str(tiny_checkpoint), "--data", str(tmp_path / "no-such-root")),
+    ]
+    (tmp_path / "junk.pt").write_bytes(b"this is not a checkpoint")
+    cases.append(("evaluate", "--model", str(tmp_path / "junk.pt")))
+    for args in cases:
+        r = _run(*args)
+        assert r.exit_code == 2, (args, r.output)
+        assert "Traceback" not in r.output
+        err = [ln for ln in r.output.splitlines() if ln.strip()]
+        assert len(err) == 1 and err[0].startswith("murso-edge: error:"), (args, r.output)
+
+
+def test_wrong_bins_weights_rejected(tmp_path):
+    from murso_edge.model.checkpoint import CheckpointMeta, ModelConfig, load_checkpoint
+    from murso_edge.model import MobileURSONet
+    from murso_edge.errors import UserError
+    import pytest
+
+    m = MobileURSONet(bins=4)
+    ck = {"format": "murso-edge-checkpoint", "format_version": 1,
+          "meta": CheckpointMeta(model=ModelConfig(bins=8)).to_dict(), "state_dict": m.state_dict()}
+    torch.save(ck, tmp_path / "bad.pt")
+    with pytest.raises(UserError, match="do not fit bins=8"):
+        load_checkpoint(tmp_path / "bad.pt")

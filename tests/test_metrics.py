@@ -1,0 +1,51 @@
+"""ESA score against the hand-computed worked example of esa-score.md."""
+
+import math
+
+import numpy as np
+import pytest
+
+from murso_edge.metrics import distance_breakdown, esa_score, g_factor
+
+
+def test_worked_example():
+    q = np.array([[1.0, 0, 0, 0]])
+    qh = np.array([[math.cos(math.radians(5)), 0, 0, math.sin(math.radians(5))]])
+    t = np.array([[0.0, 0, 10]])
+    th = np.array([[0.3, 0, 10.4]])
+    r = esa_score(q, t, qh, th)
+    assert r["e_q_deg"] == pytest.approx(10.0, abs=1e-9)
+    assert r["e_q_rad"] == pytest.approx(0.174533, abs=1e-6)
+    assert r["e_t_rel"] == pytest.approx(0.05, abs=1e-12)
+    assert r["e_t_m"] == pytest.approx(0.5, abs=1e-12)
+    assert r["esa"] == pytest.approx(0.224533, abs=1e-6)
+    assert r["n_images"] == 1
+
+
+def test_mean_over_images_and_sign_invariance():
+    q = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
+    t = np.array([[0.0, 0, 10], [0, 0, 5]])
+    r = esa_score(q, t, -q, t)  # q and -q are the same rotation
+    assert r["esa"] == pytest.approx(0.0, abs=1e-7)
+    r = esa_score(q, t, q, t + np.array([[0, 0, 1.0], [0, 0, 1.0]]))
+    assert r["esa"] == pytest.approx((0.1 + 0.2) / 2)
+
+
+def test_speedplus_floors_zero_tiny_errors():
+    q = np.array([[1.0, 0, 0, 0]])
+    t = np.array([[0.0, 0, 10]])
+    r = esa_score(q, t, q, t + [[0, 0, 0.01]], speedplus_floors=True)  # e_t = 0.001 < 0.002173
+    assert r["esa"] == 0.0
+
+
+def test_distance_breakdown_groups_images():
+    q = np.tile([1.0, 0, 0, 0], (3, 1))
+    t = np.array([[0, 0, 4.0], [0, 0, 8.0], [0, 0, 9.0]])
+    r = esa_score(q, t, q, t * 1.1)
+    rows = distance_breakdown(t, r)
+    assert [row["n_images"] for row in rows] == [1, 2]
+    assert rows[1]["e_t_rel"] == pytest.approx(0.1)
+
+
+def test_g_factor():
+    assert g_factor(0.1555, 0.0571) == pytest.approx(2.7, abs=0.05)
