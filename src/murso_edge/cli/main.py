@@ -170,6 +170,49 @@ def train(
     console.print(f"checkpoint: {path}")
 
 
+@app.command()
+@user_errors
+def quantize(
+    recipe: Path = typer.Option(..., "--recipe", help="Quantization recipe YAML (recipes/int8.yaml)."),
+    set_: list[str] = typer.Option([], "--set", help="Override one recipe field: a.b=value (repeatable)."),
+) -> None:
+    """int8 post-training quantization to an ONNX QDQ artifact, with float vs int8 ESA measured on the same images."""
+    from murso_edge.compress.pipeline import run_quantize
+    from murso_edge.compress.recipe import QuantizeRecipe
+    from murso_edge.config import load_config
+
+    cfg = load_config(QuantizeRecipe, recipe, set_)
+    r = run_quantize(cfg, str(recipe))
+    t = Table(title=f"{cfg.name}: float vs int8 on {r['data']['eval']} ({r['data']['n_images']} images)")
+    for col in ("model", "ESA", "e_q (deg)", "e_t (rel)", "e_t (m)", "size (B)", "latency (ms)"):
+        t.add_column(col, justify="right")
+    fp, i8 = r["files"]["model_fp32.onnx"], r["files"]["model_int8.onnx"]
+    t.add_row("float", f"{r['float']['esa']:.5f}", f"{r['float']['e_q_deg']:.3f}", f"{r['float']['e_t_rel']:.5f}",
+              f"{r['float']['e_t_m']:.4f}", f"{fp['bytes']:,}", f"{r['latency_ms']['fp32_ort']:.2f}")
+    t.add_row("int8", f"{r['int8']['esa']:.5f}", f"{r['int8']['e_q_deg']:.3f}", f"{r['int8']['e_t_rel']:.5f}",
+              f"{r['int8']['e_t_m']:.4f}", f"{i8['bytes']:,}", f"{r['latency_ms']['int8_ort']:.2f}")
+    console.print(t)
+    console.print(f"ESA degradation {100 * r['degradation']['esa_rel']:+.3f} % relative; "
+                  f"int8 file {i8['bytes'] / fp['bytes']:.1%} of fp32; report: {cfg.output}/report.md")
+
+
+@app.command("calib-list")
+@user_errors
+def calib_list(
+    data: Path = typer.Option(..., "--data", help="SPEED / SPEED+ root folder."),
+    split: str = typer.Option("train", "--split"),
+    n: int = typer.Option(256, "--n"),
+    seed: int = typer.Option(0, "--seed"),
+    out: Path = typer.Option(..., "--out", help="Calibration set YAML to write (e.g. calibration/speed-256.yaml)."),
+) -> None:
+    """Make a calibration set of SPEED images chosen stratified by distance."""
+    from murso_edge.compress.calibration import stratified_speed_list, write_calibration_set
+
+    cs = stratified_speed_list(data, split, n, seed)
+    write_calibration_set(cs, out)
+    console.print(f"wrote {out}: {cs.description}")
+
+
 def main() -> None:
     app()
 

@@ -1,0 +1,5 @@
+# A smaller synthetic calibration set, for quick sweeps.
+kind: synthetic
+split: calib
+n: 64
+description: 64 synthetic calibration images

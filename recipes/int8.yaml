@@ -1,0 +1,21 @@
+# int8 post-training quantization of the shipped reference model, scored on the synthetic test split.
+#   murso-edge quantize --recipe recipes/int8.yaml [--set quantize.calibration.method=entropy]
+name: int8
+seed: 0
+model:
+  path: models/reference-8bins.pt
+  bins: 8
+eval:
+  data: synthetic          # or a SPEED root folder
+  split: test              # seed 3: never used in training or validation
+  n: 500
+calibration: calibration/synthetic-256.yaml
+quantize:
+  weights: {dtype: int8, per_channel: true, symmetric: true}
+  activations: {dtype: uint8, symmetric: false}
+  calibration: {method: minmax}
+  equalize: {enabled: false}
+  bias_correction: false
+  keep_float: []
+latency: {runs: 30, threads: 1}
+output: out/int8

@@ -1,0 +1,119 @@
+"""Calibration sets: which images set the int8 activation ranges.
+
+A calibration set is a small YAML file under ``calibration/``: either a seeded synthetic split
+(``kind: synthetic``) or an explicit list of SPEED image filenames (``kind: speed_list``), usually chosen
+stratified by distance with ``murso-edge calib-list`` so that near and far targets both set the ranges.
+The quantizer sees it through onnxruntime's ``CalibrationDataReader`` protocol.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import yaml
+from onnxruntime.quantization import CalibrationDataReader
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from murso_edge.data.preprocess import to_input
+from murso_edge.data.synthetic import SPLIT_SEEDS, SceneSpec
+from murso_edge.errors import UserError
+from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
+
+
+class CalibrationSet(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["synthetic", "speed_list"]
+    n: int | None = Field(None, ge=0)  # synthetic: number of images
+    split: str = "calib"
+    seed: int | None = None  # synthetic: overrides the split's seed
+    scene: SceneSpec | None = None  # synthetic: default = the model's training scene
+    root: str | None = None  # speed_list
+    files: list[str] | None = None  # speed_list
+    description: str = ""
+
+    @model_validator(mode="after")
+    def _check(self) -> CalibrationSet:
+        if self.kind == "synthetic":
+            if self.n is None:
+                raise ValueError("'n' is required for kind synthetic")
+            if self.seed is None and self.split not in SPLIT_SEEDS:
+                raise ValueError(f"unknown synthetic split {self.split!r}")
+        elif not self.root or self.files is None:
+            raise ValueError("'root' and 'files' are required for kind speed_list")
+        return self
+
+    @property
+    def size(self) -> int:
+        return int(self.n if self.kind == "synthetic" else len(self.files or []))
+
+    def dataset(self, meta: CheckpointMeta):
+        from murso_edge.data.geometry import Camera
+        from murso_edge.data.sources import scene_of
+        from murso_edge.data.synthetic import SyntheticDataset
+
+        if self.kind == "synthetic":
+            cam = Camera.speed().resized(meta.preprocessing.input_width, meta.preprocessing.input_height)
+            seed = self.seed if self.seed is not None else SPLIT_SEEDS[self.split]
+            return SyntheticDataset(seed, int(self.n or 0), cam, self.scene or scene_of(meta))
+        from murso_edge.data.speed import SpeedDataset, Subset
+
+        ds = SpeedDataset(Path(self.root or ""), self.split)
+        index = {name: i for i, (name, _, _) in enumerate(ds.entries)}
+        missing = [f for f in self.files or [] if f not in index]
+        if missing:
+            raise UserError(f"calibration file list: {missing[0]!r} is not in {ds.labels_path}")
+        return Subset(ds, np.array([index[f] for f in self.files or []], dtype=np.int64))
+
+
+class PoseCalibrationReader(CalibrationDataReader):
+    """Feeds calibration batches to onnxruntime's calibrators (``get_next`` -> {"image": batch} or None)."""
+
+    def __init__(self, data, pre: Preprocessing, batch_size: int = 16, progress=None) -> None:
+        self.data, self.pre, self.batch_size, self.progress = data, pre, batch_size, progress
+        self.rewind()
+
+    def rewind(self) -> None:
+        self._start = 0
+
+    def batches(self):
+        for start in range(0, len(self.data), self.batch_size):
+            idx = range(start, min(len(self.data), start + self.batch_size))
+            yield np.stack([to_input(self.data[i].image, self.pre) for i in idx])
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        if self._start >= len(self.data):
+            return None
+        end = min(len(self.data), self._start + self.batch_size)
+        x = np.stack([to_input(self.data[i].image, self.pre) for i in range(self._start, end)])
+        if self.progress is not None:
+            self.progress.update(end - self._start)
+        self._start = end
+        return {"image": x}
+
+
+def stratified_speed_list(root: Path, split: str, n: int, seed: int = 0) -> CalibrationSet:
+    """Pick ``n`` labelled images spread evenly over distance: one random image from each of n distance quantiles."""
+    from murso_edge.data.speed import SpeedDataset
+
+    ds = SpeedDataset(root, split)
+    if not ds.labelled:
+        raise UserError(f"{ds.labels_path}: a stratified list needs labelled images")
+    if not 0 < n <= len(ds):
+        raise UserError(f"--n {n}: must be between 1 and {len(ds)} (images in split {split!r})")
+    dist = np.array([np.linalg.norm(t) for _, _, t in ds.entries])
+    order = np.argsort(dist, kind="stable")
+    rng = np.random.default_rng(seed)
+    picks = [int(rng.choice(stratum)) for stratum in np.array_split(order, n)]
+    files = [ds.entries[i][0] for i in sorted(picks)]
+    return CalibrationSet(kind="speed_list", root=str(root), split=split, files=files,
+                          description=f"{n} images of {split} stratified by distance (seed {seed})")
+
+
+def write_calibration_set(cs: CalibrationSet, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(yaml.safe_dump(cs.model_dump(exclude_none=True), sort_keys=False))
+    tmp.replace(path)

@@ -1,0 +1,72 @@
+"""int8 post-training quantization of an ONNX graph with onnxruntime's static quantizer (QDQ format).
+
+onnxruntime.quantization is the engine (calibrators, QDQ insertion, per-channel weights); this module maps the
+recipe's settings onto it and resolves ``keep_float`` patterns against the module paths that the torch exporter
+writes into node names (``/features/features.0/features.0.0/Conv`` -> ``features.0.0``).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import logging
+from pathlib import Path
+
+import onnx
+from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+from murso_edge.compress.recipe import QuantizeSettings
+from murso_edge.errors import UserError
+
+METHODS = {
+    "minmax": CalibrationMethod.MinMax,
+    "percentile": CalibrationMethod.Percentile,
+    "entropy": CalibrationMethod.Entropy,
+}
+
+
+def module_path(node_name: str) -> str:
+    parts = [p for p in node_name.split("/") if p]
+    return parts[-2] if len(parts) >= 2 else node_name
+
+
+def resolve_keep_float(proto: onnx.ModelProto, patterns: list[str]) -> list[str]:
+    """ONNX node names whose module path (or node name) matches a pattern; a pattern matching nothing is an error."""
+    names: list[str] = []
+    for pat in patterns:
+        hit = [n.name for n in proto.graph.node
+               if n.op_type in ("Conv", "Gemm", "MatMul")
+               and (fnmatch.fnmatchcase(module_path(n.name), pat) or fnmatch.fnmatchcase(n.name, pat))]
+        if not hit:
+            raise UserError(f"quantize.keep_float: pattern {pat!r} matches no Conv/Gemm layer")
+        names += [h for h in hit if h not in names]
+    return names
+
+
+def quantize_int8(fp32_path: Path, out_path: Path, reader, settings: QuantizeSettings) -> list[str]:
+    """Write the QDQ int8 model; returns the node names kept in float."""
+    proto = onnx.load(str(fp32_path))
+    keep = resolve_keep_float(proto, settings.keep_float)
+    cal = settings.calibration
+    extra = {
+        "ActivationSymmetric": settings.activations.symmetric,
+        "WeightSymmetric": True,
+        "CalibMovingAverage": cal.moving_average,
+        # Not "CalibMaxIntermediateOutputs": in onnxruntime 1.32 MinMaxCalibrater.collect_data drops the
+        # collected batches when that limit is reached instead of merging their ranges.
+    }
+    if cal.method in ("percentile", "entropy"):
+        extra["CalibNumBins"] = cal.num_bins
+    if cal.method == "percentile":
+        extra["CalibPercentile"] = cal.percentile
+    logging.getLogger("root").setLevel(logging.ERROR)
+    quantize_static(
+        str(fp32_path), str(out_path), reader,
+        quant_format=QuantFormat.QDQ,
+        per_channel=settings.weights.per_channel,
+        activation_type=QuantType.QUInt8 if settings.activations.dtype == "uint8" else QuantType.QInt8,
+        weight_type=QuantType.QInt8,
+        nodes_to_exclude=keep,
+        calibrate_method=METHODS[cal.method],
+        extra_options=extra,
+    )
+    return keep
