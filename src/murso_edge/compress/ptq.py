@@ -25,8 +25,16 @@ METHODS = {
 
 
 def module_path(node_name: str) -> str:
-    parts = [p for p in node_name.split("/") if p]
-    return parts[-2] if len(parts) >= 2 else node_name
+    """torch module path of an exported node: ``/features/features.1/conv/conv.0/conv.0.0/Conv`` ->
+    ``features.1.conv.0.0`` (each scope repeats its parent's local name for Sequential children)."""
+    parts = [p for p in node_name.split("/") if p][:-1]
+    if not parts:
+        return node_name
+    path, prev = parts[0], parts[0]
+    for comp in parts[1:]:
+        path += comp[len(prev):] if comp.startswith(prev + ".") else "." + comp
+        prev = comp
+    return path
 
 
 def resolve_keep_float(proto: onnx.ModelProto, patterns: list[str]) -> list[str]:

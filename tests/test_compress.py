@@ -1,0 +1,112 @@
+"""Compression transforms against independent references: folding and CLE preserve the function, bias
+correction removes the mean shift it targets, keep_float patterns resolve to the right layers."""
+
+import copy
+
+import pytest
+import torch
+from torch import nn
+
+from murso_edge.compress.bias_correction import correct_bias, fake_quant_per_channel
+from murso_edge.compress.equalize import equalize, range_spread
+from murso_edge.compress.fold import fold_batchnorm
+from murso_edge.model import MobileURSONet
+
+
+def _trained_like(seed=0, bins=4):
+    """A model with non-trivial BN statistics (as after training), in eval mode."""
+    torch.manual_seed(seed)
+    m = MobileURSONet(bins=bins)
+    for mod in m.modules():
+        if isinstance(mod, nn.BatchNorm2d):
+            c = mod.num_features
+            mod.running_mean.uniform_(-0.5, 0.5)
+            mod.running_var.uniform_(0.2, 3.0)
+            mod.weight.data.uniform_(0.2, 2.0)
+            mod.bias.data.uniform_(-0.3, 0.3)
+            assert c > 0
+    return m.eval()
+
+
+def test_fold_batchnorm_preserves_outputs():
+    m = _trained_like()
+    f = fold_batchnorm(m)
+    assert not any(isinstance(x, nn.BatchNorm2d) for x in f.modules())
+    x = torch.randn(2, 3, 40, 64)
+    for a, b in zip(m(x), f(x)):
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-4)
+
+
+def test_fold_single_pair_by_hand():
+    conv = nn.Conv2d(1, 1, 1, bias=False)
+    conv.weight.data.fill_(2.0)
+    bn = nn.BatchNorm2d(1).eval()
+    bn.running_mean.fill_(1.0)
+    bn.running_var.fill_(4.0 - bn.eps)  # sigma = 2
+    bn.weight.data.fill_(3.0)
+    bn.bias.data.fill_(0.5)
+    from murso_edge.compress.fold import fold_conv_bn
+
+    fused = fold_conv_bn(conv, bn)
+    # y = 3 * (2x - 1) / 2 + 0.5 = 3x - 1
+    assert fused.weight.item() == pytest.approx(3.0) and fused.bias.item() == pytest.approx(-1.0)
+
+
+def _relu_only(m):
+    m = copy.deepcopy(m)
+    for mod in m.modules():
+        for name, child in mod.named_children():
+            if isinstance(child, nn.ReLU6):
+                mod._modules[name] = nn.ReLU()
+    return m
+
+
+def test_equalize_preserves_function_with_relu_and_evens_ranges():
+    f = fold_batchnorm(_trained_like(1))
+    e = equalize(f)
+    x = torch.randn(2, 3, 40, 64)
+    ref = _relu_only(f)  # CLE's only functional change is ReLU6 -> ReLU inside equalised chains
+    for a, b in zip(ref(x), e(x)):
+        assert torch.allclose(a, b, atol=1e-3, rtol=1e-3)
+    assert range_spread(e) < range_spread(f)
+
+
+def test_fake_quant_matches_int8_grid():
+    w = torch.tensor([[1.27, -0.5, 0.004], [0.1, 0.2, -0.3]])
+    q = fake_quant_per_channel(w)
+    # channel 0: scale 0.01 -> 1.27, -0.50, 0.00; channel 1: scale 0.3/127
+    assert torch.allclose(q[0], torch.tensor([1.27, -0.50, 0.0]), atol=1e-6)
+    assert (q[1] / (0.3 / 127)).round().tolist() == [42.0, 85.0, -127.0]
+
+
+def test_bias_correction_cancels_mean_shift_of_a_linear_layer():
+    torch.manual_seed(0)
+    lin = nn.Linear(64, 8)
+    model = nn.Sequential(lin).eval()
+    xs = [torch.rand(32, 64) + 1.0 for _ in range(4)]  # positive mean inputs: rounding errors do not cancel
+    corrected = correct_bias(model, xs)
+    quant = copy.deepcopy(corrected)
+    quant[0].weight.data = fake_quant_per_channel(quant[0].weight.data)
+    plain = copy.deepcopy(model)
+    plain[0].weight.data = fake_quant_per_channel(plain[0].weight.data)
+    x = torch.cat(xs)
+    ref = model(x).mean(0)
+    err_plain = (plain(x).mean(0) - ref).abs().max()
+    err_corr = (quant(x).mean(0) - ref).abs().max()
+    assert err_corr < 0.05 * err_plain
+
+
+def test_keep_float_patterns_resolve(tiny_checkpoint):
+    from murso_edge.compress.ptq import module_path, resolve_keep_float
+    from murso_edge.errors import UserError
+    from murso_edge.export.onnx_graph import export_onnx
+    from murso_edge.model.checkpoint import load_checkpoint
+
+    m, meta = load_checkpoint(tiny_checkpoint)
+    proto = export_onnx(fold_batchnorm(m), meta)
+    names = resolve_keep_float(proto, ["ori.*"])
+    assert len(names) == 1 and "ori" in names[0]
+    assert len(resolve_keep_float(proto, ["features.1.*"])) == 2  # depthwise + project conv of block 1
+    assert module_path("/features/features.1/conv/conv.0/conv.0.0/Conv") == "features.1.conv.0.0"
+    with pytest.raises(UserError, match="matches no"):
+        resolve_keep_float(proto, ["nothing.here"])
