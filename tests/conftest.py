@@ -20,7 +20,9 @@ def tiny_checkpoint(tmp_path_factory):
     m = MobileURSONet(bins=4, position_encoding="uv_logz")
     m.eval()
     path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
-    meta = CheckpointMeta(preprocessing=Preprocessing(input_width=64, input_height=40),
-                          training={"recipe": {"data": {"scene": {"distance_max": 20.0}}}})
+    meta = CheckpointMeta(
+        preprocessing=Preprocessing(input_width=64, input_height=40),
+        training={"recipe": {"data": {"scene": {"distance_max": 20.0}}}},
+    )
     save_checkpoint(m, meta, path)
     return path

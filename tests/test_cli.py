@@ -29,8 +29,19 @@ def test_model_info_prints_paper_counts():
 
 def test_evaluate_writes_json_with_keys(tiny_checkpoint, tmp_path):
     out = tmp_path / "m.json"
-    r = _run("evaluate", "--model", str(tiny_checkpoint), "--data", "synthetic", "--split", "test", "--n", "8",
-             "--json", str(out))
+    r = _run(
+        "evaluate",
+        "--model",
+        str(tiny_checkpoint),
+        "--data",
+        "synthetic",
+        "--split",
+        "test",
+        "--n",
+        "8",
+        "--json",
+        str(out),
+    )
     assert r.exit_code == 0, r.output
     d = json.loads(out.read_text())
     for k in ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images", "by_distance"):
@@ -43,8 +54,19 @@ def test_evaluate_on_speed_folder_matches_synthetic(tiny_checkpoint, tmp_path):
     """The same images scored through the SPEED reader (JPEG on disk) and rendered in memory agree closely."""
     r = _run("synth", "--out", str(tmp_path / "speed"), "--n", "4", "--seed", "3", "--size", "64x40")
     assert r.exit_code == 0, r.output
-    r = _run("evaluate", "--model", str(tiny_checkpoint), "--data", str(tmp_path / "speed"), "--split", "train",
-             "--json", str(tmp_path / "a.json"), "--submission", str(tmp_path / "sub.csv"))
+    r = _run(
+        "evaluate",
+        "--model",
+        str(tiny_checkpoint),
+        "--data",
+        str(tmp_path / "speed"),
+        "--split",
+        "train",
+        "--json",
+        str(tmp_path / "a.json"),
+        "--submission",
+        str(tmp_path / "sub.csv"),
+    )
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "a.json").read_text())["n_images"] == 4
     assert len((tmp_path / "sub.csv").read_text().splitlines()) == 4
@@ -68,14 +90,19 @@ def test_user_errors_exit_2_with_one_line(tiny_checkpoint, tmp_path):
 
 
 def test_wrong_bins_weights_rejected(tmp_path):
-    from murso_edge.model.checkpoint import CheckpointMeta, ModelConfig, load_checkpoint
-    from murso_edge.model import MobileURSONet
-    from murso_edge.errors import UserError
     import pytest
 
+    from murso_edge.errors import UserError
+    from murso_edge.model import MobileURSONet
+    from murso_edge.model.checkpoint import CheckpointMeta, ModelConfig, load_checkpoint
+
     m = MobileURSONet(bins=4)
-    ck = {"format": "murso-edge-checkpoint", "format_version": 1,
-          "meta": CheckpointMeta(model=ModelConfig(bins=8)).to_dict(), "state_dict": m.state_dict()}
+    ck = {
+        "format": "murso-edge-checkpoint",
+        "format_version": 1,
+        "meta": CheckpointMeta(model=ModelConfig(bins=8)).to_dict(),
+        "state_dict": m.state_dict(),
+    }
     torch.save(ck, tmp_path / "bad.pt")
     with pytest.raises(UserError, match="do not fit bins=8"):
         load_checkpoint(tmp_path / "bad.pt")

@@ -42,8 +42,15 @@ def _authors_state_dict(k_ori: int) -> dict[str, torch.Tensor]:
     sd["features.0.0.weight"] = torch.randn(32, 3, 3, 3)
     bn("features.0.1", 32)
     cin, idx = 32, 1
-    for t, c, n, _s in [(1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), (6, 96, 3, 1),
-                        (6, 160, 3, 2), (6, 320, 1, 1)]:
+    for t, c, n, _s in [
+        (1, 16, 1, 1),
+        (6, 24, 2, 2),
+        (6, 32, 3, 2),
+        (6, 64, 4, 2),
+        (6, 96, 3, 1),
+        (6, 160, 3, 2),
+        (6, 320, 1, 1),
+    ]:
         for _ in range(n):
             hid = cin * t
             p = f"features.{idx}.conv"

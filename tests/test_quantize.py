@@ -67,8 +67,13 @@ def test_same_recipe_same_seed_same_bytes(recipe, tmp_path):
 
 
 def test_options_cle_bias_correction_entropy_keep_float(recipe, tmp_path):
-    r = _quantize(recipe, "quantize.equalize.enabled=true", "quantize.bias_correction=true",
-                  "quantize.calibration.method=entropy", "quantize.keep_float=['ori.*']")
+    r = _quantize(
+        recipe,
+        "quantize.equalize.enabled=true",
+        "quantize.bias_correction=true",
+        "quantize.calibration.method=entropy",
+        "quantize.keep_float=['ori.*']",
+    )
     assert r.exit_code == 0, r.output
     rep = json.loads((tmp_path / "out" / "int8" / "report.json").read_text())
     assert rep["steps"]["equalize"] and rep["steps"]["bias_correction"]

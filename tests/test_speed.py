@@ -79,10 +79,20 @@ def test_speedplus_layout(tmp_path):
     for e in labels:
         e["q_vbs2tango_true"] = e.pop("q_vbs2tango")
     (root / "synthetic" / "validation.json").write_text(json.dumps(labels))
-    (root / "camera.json").write_text(json.dumps({
-        "Nu": 1920, "Nv": 1200, "ppx": 960, "ppy": 600, "fx": 2988.5795, "fy": 2988.3401,
-        "cameraMatrix": [[2988.5795, 0, 960], [0, 2988.3401, 600], [0, 0, 1]],
-        "distCoeffs": [-0.22383, 0.51410, -0.000665, -0.000214, -0.13124]}))
+    (root / "camera.json").write_text(
+        json.dumps(
+            {
+                "Nu": 1920,
+                "Nv": 1200,
+                "ppx": 960,
+                "ppy": 600,
+                "fx": 2988.5795,
+                "fy": 2988.3401,
+                "cameraMatrix": [[2988.5795, 0, 960], [0, 2988.3401, 600], [0, 0, 1]],
+                "distCoeffs": [-0.22383, 0.51410, -0.000665, -0.000214, -0.13124],
+            }
+        )
+    )
     sp = SpeedDataset(root, "synthetic/validation")
     assert len(sp) == 3 and sp.camera.fy == pytest.approx(2988.3401) and len(sp.camera.dist) == 5
     assert np.allclose(sp[0].q, ds[0].q)

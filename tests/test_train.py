@@ -8,12 +8,21 @@ from murso_edge.train.recipe import TrainRecipe
 
 
 def _recipe(out, **kw):
-    return TrainRecipe.model_validate({
-        "out_dir": str(out), "seed": 1, "threads": 1,
-        "model": {"bins": 4, "position_encoding": "uv_logz"},
-        "data": {"input_size": [64, 40], "val_images": 4, "workers": 0},
-        "optim": {"name": "adamw", "lr": 1e-3, "schedule": "cosine", "warmup_images": 8},
-        "batch_size": 4, "total_images": 16, "val_every_images": 8, "checkpoint_every_images": 8, **kw})
+    return TrainRecipe.model_validate(
+        {
+            "out_dir": str(out),
+            "seed": 1,
+            "threads": 1,
+            "model": {"bins": 4, "position_encoding": "uv_logz"},
+            "data": {"input_size": [64, 40], "val_images": 4, "workers": 0},
+            "optim": {"name": "adamw", "lr": 1e-3, "schedule": "cosine", "warmup_images": 8},
+            "batch_size": 4,
+            "total_images": 16,
+            "val_every_images": 8,
+            "checkpoint_every_images": 8,
+            **kw,
+        }
+    )
 
 
 def test_resume_equals_uninterrupted(tmp_path):
@@ -31,9 +40,11 @@ def test_resume_equals_uninterrupted(tmp_path):
 
 
 def test_lr_schedules():
-    r = _recipe("x", total_images=1000, optim={"name": "sgd", "lr": 0.01, "schedule": "step",
-                                                "milestones": [0.6, 0.9]})
+    r = _recipe("x", total_images=1000, optim={"name": "sgd", "lr": 0.01, "schedule": "step", "milestones": [0.6, 0.9]})
     assert lr_at(r, 0) == 0.01 and abs(lr_at(r, 600) - 0.001) < 1e-12 and abs(lr_at(r, 950) - 1e-4) < 1e-12
-    c = _recipe("x", total_images=1000, optim={"name": "adamw", "lr": 1.0, "schedule": "cosine",
-                                                "warmup_images": 100, "min_lr_ratio": 0.0})
+    c = _recipe(
+        "x",
+        total_images=1000,
+        optim={"name": "adamw", "lr": 1.0, "schedule": "cosine", "warmup_images": 100, "min_lr_ratio": 0.0},
+    )
     assert lr_at(c, 0) < 0.1 and abs(lr_at(c, 100) - 1.0) < 1e-9 and abs(lr_at(c, 550) - 0.5) < 1e-9

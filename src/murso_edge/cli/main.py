@@ -24,15 +24,26 @@ console = Console(width=max(130, shutil.get_terminal_size((130, 24)).columns))
 @app.command("model-info")
 @user_errors
 def model_info(
-    bins: list[str] = typer.Option(["regression", "8", "12", "16", "24", "32"], "--bins",
-                                   help="Variants to list: 'regression' or a bins-per-dimension number."),
+    bins: list[str] = typer.Option(
+        ["regression", "8", "12", "16", "24", "32"],
+        "--bins",
+        help="Variants to list: 'regression' or a bins-per-dimension number.",
+    ),
 ) -> None:
     """Parameter counts of Mobile-URSONet variants (the paper's table, exact integers)."""
     from murso_edge.model import MobileURSONet, OrientationBins, count_parameters
 
     table = Table(title="Mobile-URSONet parameters (MobileNet-v2 width 1.0)")
-    for col in ("variant", "orientation outputs", "redundant bins", "backbone", "position head",
-                "orientation head", "total", "total (M)"):
+    for col in (
+        "variant",
+        "orientation outputs",
+        "redundant bins",
+        "backbone",
+        "position head",
+        "orientation head",
+        "total",
+        "total (M)",
+    ):
         table.add_column(col, justify="right")
     for b in bins:
         if b == "regression":
@@ -47,9 +58,16 @@ def model_info(
         m = MobileURSONet(bins=n)
         red = "-" if n is None else str(int(OrientationBins(n).redundant.sum()))
         total = count_parameters(m)
-        table.add_row(b if n is None else f"{n} bins", str(m.config.ori_outputs), red,
-                      f"{count_parameters(m.features):,}", f"{count_parameters(m.pos):,}",
-                      f"{count_parameters(m.ori):,}", f"{total:,}", f"{int(total / 1e5) / 10:.1f}")
+        table.add_row(
+            b if n is None else f"{n} bins",
+            str(m.config.ori_outputs),
+            red,
+            f"{count_parameters(m.features):,}",
+            f"{count_parameters(m.pos):,}",
+            f"{count_parameters(m.ori):,}",
+            f"{total:,}",
+            f"{int(total / 1e5) / 10:.1f}",
+        )
     console.print(table)
 
 
@@ -57,16 +75,28 @@ def _print_eval(res: dict, title: str) -> None:
     t = Table(title=title)
     for col in ("images", "ESA", "e_q (deg)", "e_q median (deg)", "e_t (rel)", "e_t (m)"):
         t.add_column(col, justify="right")
-    t.add_row(str(res["n_images"]), f"{res['esa']:.4f}", f"{res['e_q_deg']:.2f}", f"{res['e_q_deg_median']:.2f}",
-              f"{res['e_t_rel']:.4f}", f"{res['e_t_m']:.3f}")
+    t.add_row(
+        str(res["n_images"]),
+        f"{res['esa']:.4f}",
+        f"{res['e_q_deg']:.2f}",
+        f"{res['e_q_deg_median']:.2f}",
+        f"{res['e_t_rel']:.4f}",
+        f"{res['e_t_m']:.3f}",
+    )
     console.print(t)
     d = Table(title="by distance")
     for col in ("range (m)", "images", "ESA", "e_q (deg)", "e_t (rel)", "e_t (m)"):
         d.add_column(col, justify="right")
     for row in res["by_distance"]:
         lo, hi = row["range_m"]
-        d.add_row(f"{lo:g}-{hi:g}" if hi is not None else f">{lo:g}", str(row["n_images"]), f"{row['esa']:.4f}",
-                  f"{row['e_q_deg']:.2f}", f"{row['e_t_rel']:.4f}", f"{row['e_t_m']:.3f}")
+        d.add_row(
+            f"{lo:g}-{hi:g}" if hi is not None else f">{lo:g}",
+            str(row["n_images"]),
+            f"{row['esa']:.4f}",
+            f"{row['e_q_deg']:.2f}",
+            f"{row['e_t_rel']:.4f}",
+            f"{row['e_t_m']:.3f}",
+        )
     console.print(d)
 
 
@@ -187,13 +217,29 @@ def quantize(
     for col in ("model", "ESA", "e_q (deg)", "e_t (rel)", "e_t (m)", "size (B)", "latency (ms)"):
         t.add_column(col, justify="right")
     fp, i8 = r["files"]["model_fp32.onnx"], r["files"]["model_int8.onnx"]
-    t.add_row("float", f"{r['float']['esa']:.5f}", f"{r['float']['e_q_deg']:.3f}", f"{r['float']['e_t_rel']:.5f}",
-              f"{r['float']['e_t_m']:.4f}", f"{fp['bytes']:,}", f"{r['latency_ms']['fp32_ort']:.2f}")
-    t.add_row("int8", f"{r['int8']['esa']:.5f}", f"{r['int8']['e_q_deg']:.3f}", f"{r['int8']['e_t_rel']:.5f}",
-              f"{r['int8']['e_t_m']:.4f}", f"{i8['bytes']:,}", f"{r['latency_ms']['int8_ort']:.2f}")
+    t.add_row(
+        "float",
+        f"{r['float']['esa']:.5f}",
+        f"{r['float']['e_q_deg']:.3f}",
+        f"{r['float']['e_t_rel']:.5f}",
+        f"{r['float']['e_t_m']:.4f}",
+        f"{fp['bytes']:,}",
+        f"{r['latency_ms']['fp32_ort']:.2f}",
+    )
+    t.add_row(
+        "int8",
+        f"{r['int8']['esa']:.5f}",
+        f"{r['int8']['e_q_deg']:.3f}",
+        f"{r['int8']['e_t_rel']:.5f}",
+        f"{r['int8']['e_t_m']:.4f}",
+        f"{i8['bytes']:,}",
+        f"{r['latency_ms']['int8_ort']:.2f}",
+    )
     console.print(t)
-    console.print(f"ESA degradation {100 * r['degradation']['esa_rel']:+.3f} % relative; "
-                  f"int8 file {i8['bytes'] / fp['bytes']:.1%} of fp32; report: {cfg.output}/report.md")
+    console.print(
+        f"ESA degradation {100 * r['degradation']['esa_rel']:+.3f} % relative; "
+        f"int8 file {i8['bytes'] / fp['bytes']:.1%} of fp32; report: {cfg.output}/report.md"
+    )
 
 
 @app.command("calib-list")

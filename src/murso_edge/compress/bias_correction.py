@@ -27,7 +27,9 @@ def fake_quant_per_channel(w: torch.Tensor, bits: int = 8) -> torch.Tensor:
 def correct_bias(model: nn.Module, batches: Iterable[torch.Tensor], skip: set[str] | None = None) -> nn.Module:
     """Return a copy of a BN-folded model whose conv/linear biases absorb the expected int8 weight error."""
     model = copy.deepcopy(model).eval()
-    layers = {n: m for n, m in model.named_modules() if isinstance(m, (nn.Conv2d, nn.Linear)) and n not in (skip or set())}
+    layers = {
+        n: m for n, m in model.named_modules() if isinstance(m, (nn.Conv2d, nn.Linear)) and n not in (skip or set())
+    }
     sums: dict[str, torch.Tensor] = {}
     count = {"n": 0}
 
@@ -36,6 +38,7 @@ def correct_bias(model: nn.Module, batches: Iterable[torch.Tensor], skip: set[st
             x = inputs[0]
             mean = x.mean(dim=(0, 2, 3)) if x.ndim == 4 else x.mean(dim=0)
             sums[name] = sums.get(name, 0) + mean * x.shape[0]
+
         return fn
 
     handles = [m.register_forward_pre_hook(hook(n)) for n, m in layers.items()]

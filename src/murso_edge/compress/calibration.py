@@ -108,8 +108,13 @@ def stratified_speed_list(root: Path, split: str, n: int, seed: int = 0) -> Cali
     rng = np.random.default_rng(seed)
     picks = [int(rng.choice(stratum)) for stratum in np.array_split(order, n)]
     files = [ds.entries[i][0] for i in sorted(picks)]
-    return CalibrationSet(kind="speed_list", root=str(root), split=split, files=files,
-                          description=f"{n} images of {split} stratified by distance (seed {seed})")
+    return CalibrationSet(
+        kind="speed_list",
+        root=str(root),
+        split=split,
+        files=files,
+        description=f"{n} images of {split} stratified by distance (seed {seed})",
+    )
 
 
 def write_calibration_set(cs: CalibrationSet, path: Path) -> None:

@@ -31,7 +31,6 @@ from murso_edge.data.sources import open_dataset
 from murso_edge.errors import UserError
 from murso_edge.evaluate import evaluate_predictor, torch_predictor
 from murso_edge.export.onnx_graph import export_onnx, get_meta, save_onnx_atomic, set_meta
-from murso_edge.metrics import summary
 from murso_edge.model.checkpoint import load_checkpoint
 from murso_edge.model.ursonet import count_parameters
 from murso_edge.runtime.ort import OrtPosePredictor, make_session
@@ -62,9 +61,15 @@ def versions() -> dict[str, str]:
 
     from murso_edge import __version__
 
-    return {"murso_edge": __version__, "torch": str(torch.__version__), "onnx": onnx.__version__,
-            "onnxruntime": onnxruntime.__version__, "numpy": np.__version__,
-            "python": sys.version.split()[0], "platform": platform.platform()}
+    return {
+        "murso_edge": __version__,
+        "torch": str(torch.__version__),
+        "onnx": onnx.__version__,
+        "onnxruntime": onnxruntime.__version__,
+        "numpy": np.__version__,
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+    }
 
 
 def _metrics(res: dict[str, Any]) -> dict[str, Any]:
@@ -129,8 +134,9 @@ def _run_in(stage: Path, recipe: QuantizeRecipe, model, meta, eval_data, cal_dat
         prepared = correct_bias(prepared, (torch.from_numpy(x) for x in reader.batches()))
     prepared_res = None
     if q.equalize.enabled or q.bias_correction:
-        prepared_res, _ = evaluate_predictor(torch_predictor(prepared), eval_data, pre, bs,
-                                             progress="evaluate prepared float")
+        prepared_res, _ = evaluate_predictor(
+            torch_predictor(prepared), eval_data, pre, bs, progress="evaluate prepared float"
+        )
 
     fp32_path, int8_path = stage / "model_fp32.onnx", stage / "model_int8.onnx"
     save_onnx_atomic(export_onnx(folded, meta, q.opset), fp32_path)
@@ -146,23 +152,34 @@ def _run_in(stage: Path, recipe: QuantizeRecipe, model, meta, eval_data, cal_dat
         set_meta(int8_proto, meta)
     save_onnx_atomic(int8_proto, int8_path)
 
-    fp32_onnx_res, _ = evaluate_predictor(OrtPosePredictor(fp32_path), eval_data, pre, bs, progress="evaluate fp32 onnx")
+    fp32_onnx_res, _ = evaluate_predictor(
+        OrtPosePredictor(fp32_path), eval_data, pre, bs, progress="evaluate fp32 onnx"
+    )
     int8_res, _ = evaluate_predictor(OrtPosePredictor(int8_path), eval_data, pre, bs, progress="evaluate int8 onnx")
 
     lat = recipe.latency
     x1 = np.zeros((1, 3, pre.input_height, pre.input_width), np.float32)
     sessions = {"fp32_ort": make_session(fp32_path, lat.threads), "int8_ort": make_session(int8_path, lat.threads)}
-    timings = time_interleaved({k: (lambda s=s: s.run(None, {"image": x1})) for k, s in sessions.items()},
-                               lat.runs, lat.warmup)
+    timings = time_interleaved(
+        {k: (lambda s=s: s.run(None, {"image": x1})) for k, s in sessions.items()}, lat.runs, lat.warmup
+    )
 
     f, i8 = float_res["esa"], int8_res["esa"]
     fp32_proto = onnx.load(str(fp32_path))
     report: dict[str, Any] = {
         "recipe": recipe.model_dump(mode="json"),
-        "model": {"path": recipe.model.path, "bins": meta.model.bins, "input_size": [pre.input_width, pre.input_height],
-                  "position_encoding": meta.model.position_encoding},
-        "data": {"eval": f"{recipe.eval.data}:{recipe.eval.split}", "n_images": float_res["n_images"],
-                 "calibration": recipe.calibration, "calibration_images": len(cal_data)},
+        "model": {
+            "path": recipe.model.path,
+            "bins": meta.model.bins,
+            "input_size": [pre.input_width, pre.input_height],
+            "position_encoding": meta.model.position_encoding,
+        },
+        "data": {
+            "eval": f"{recipe.eval.data}:{recipe.eval.split}",
+            "n_images": float_res["n_images"],
+            "calibration": recipe.calibration,
+            "calibration_images": len(cal_data),
+        },
         "float": _metrics(float_res),
         "float_onnx": _metrics(fp32_onnx_res),
         "int8": _metrics(int8_res),
@@ -172,8 +189,12 @@ def _run_in(stage: Path, recipe: QuantizeRecipe, model, meta, eval_data, cal_dat
             "e_q_deg_abs": int8_res["e_q_deg"] - float_res["e_q_deg"],
             "e_t_rel_abs": int8_res["e_t_rel"] - float_res["e_t_rel"],
         },
-        "steps": {**steps, "equalize": q.equalize.enabled, "bias_correction": q.bias_correction,
-                  "keep_float_nodes": keep},
+        "steps": {
+            **steps,
+            "equalize": q.equalize.enabled,
+            "bias_correction": q.bias_correction,
+            "keep_float_nodes": keep,
+        },
         "params": {
             "count": count_parameters(model),
             "bytes_fp32": initializer_bytes(fp32_proto),
@@ -184,7 +205,10 @@ def _run_in(stage: Path, recipe: QuantizeRecipe, model, meta, eval_data, cal_dat
             "fp32_ort": timings["fp32_ort"]["median_ms"],
             "int8_ort": timings["int8_ort"]["median_ms"],
             "ratio_int8_fp32": timings["int8_ort"]["median_ms"] / timings["fp32_ort"]["median_ms"],
-            "threads": lat.threads, "batch": 1, "runs": lat.runs, "statistic": "median",
+            "threads": lat.threads,
+            "batch": 1,
+            "runs": lat.runs,
+            "statistic": "median",
             "machine": platform.processor() or platform.machine(),
             "detail": timings,
         },

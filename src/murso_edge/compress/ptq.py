@@ -32,7 +32,7 @@ def module_path(node_name: str) -> str:
         return node_name
     path, prev = parts[0], parts[0]
     for comp in parts[1:]:
-        path += comp[len(prev):] if comp.startswith(prev + ".") else "." + comp
+        path += comp[len(prev) :] if comp.startswith(prev + ".") else "." + comp
         prev = comp
     return path
 
@@ -41,9 +41,12 @@ def resolve_keep_float(proto: onnx.ModelProto, patterns: list[str]) -> list[str]
     """ONNX node names whose module path (or node name) matches a pattern; a pattern matching nothing is an error."""
     names: list[str] = []
     for pat in patterns:
-        hit = [n.name for n in proto.graph.node
-               if n.op_type in ("Conv", "Gemm", "MatMul")
-               and (fnmatch.fnmatchcase(module_path(n.name), pat) or fnmatch.fnmatchcase(n.name, pat))]
+        hit = [
+            n.name
+            for n in proto.graph.node
+            if n.op_type in ("Conv", "Gemm", "MatMul")
+            and (fnmatch.fnmatchcase(module_path(n.name), pat) or fnmatch.fnmatchcase(n.name, pat))
+        ]
         if not hit:
             raise UserError(f"quantize.keep_float: pattern {pat!r} matches no Conv/Gemm layer")
         names += [h for h in hit if h not in names]
@@ -68,7 +71,9 @@ def quantize_int8(fp32_path: Path, out_path: Path, reader, settings: QuantizeSet
         extra["CalibPercentile"] = cal.percentile
     logging.getLogger("root").setLevel(logging.ERROR)
     quantize_static(
-        str(fp32_path), str(out_path), reader,
+        str(fp32_path),
+        str(out_path),
+        reader,
         quant_format=QuantFormat.QDQ,
         per_channel=settings.weights.per_channel,
         activation_type=QuantType.QUInt8 if settings.activations.dtype == "uint8" else QuantType.QInt8,

@@ -8,12 +8,15 @@ from typing import Any
 
 
 def _row(name: str, m: dict[str, Any]) -> str:
-    return (f"| {name} | {m['esa']:.5f} | {m['e_q_deg']:.3f} | {m['e_q_deg_median']:.3f} | {m['e_t_rel']:.5f} "
-            f"| {m['e_t_m']:.4f} | {m['n_images']} |")
+    return (
+        f"| {name} | {m['esa']:.5f} | {m['e_q_deg']:.3f} | {m['e_q_deg_median']:.3f} | {m['e_t_rel']:.5f} "
+        f"| {m['e_t_m']:.4f} | {m['n_images']} |"
+    )
 
 
 def render_markdown(r: dict[str, Any]) -> str:
     d, p, lat = r["degradation"], r["params"], r["latency_ms"]
+    onoff = {True: "on", False: "off"}
     lines = [
         f"# Quantization report: {r['recipe']['name']}",
         "",
@@ -21,7 +24,7 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"{r['model']['input_size'][1]}), evaluated on `{r['data']['eval']}` ({r['data']['n_images']} images), "
         f"calibrated on `{r['data']['calibration']}` ({r['data']['calibration_images']} images, "
         f"method {r['recipe']['quantize']['calibration']['method']}, equalisation "
-        f"{'on' if r['steps']['equalize'] else 'off'}, bias correction {'on' if r['steps']['bias_correction'] else 'off'}).",
+        f"{onoff[r['steps']['equalize']]}, bias correction {onoff[r['steps']['bias_correction']]}).",
         "",
         "## Accuracy (same images, same decoding)",
         "",

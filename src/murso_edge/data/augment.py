@@ -40,8 +40,14 @@ def rotate_in_plane(
     r = rotz(angle)
     k = cam.matrix
     h = k @ r @ np.linalg.inv(k)
-    warped = cv2.warpPerspective(image, h, (image.shape[1], image.shape[0]), flags=cv2.INTER_LINEAR,
-                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    warped = cv2.warpPerspective(
+        image,
+        h,
+        (image.shape[1], image.shape[0]),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
     dq = np.array([np.cos(angle / 2), 0.0, 0.0, np.sin(angle / 2)])
     q_new = quat_multiply(dq, q)
     if q_new[0] < 0:

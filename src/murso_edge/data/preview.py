@@ -11,8 +11,9 @@ from murso_edge.data.geometry import TANGO_KEYPOINTS, Camera, project
 from murso_edge.data.synthetic import SceneSpec, SyntheticDataset
 
 
-def sample_grid(out: Path, seed: int, rows: int, cols: int, width: int, height: int,
-                scene: SceneSpec | None = None) -> Path:
+def sample_grid(
+    out: Path, seed: int, rows: int, cols: int, width: int, height: int, scene: SceneSpec | None = None
+) -> Path:
     cam = Camera.speed().resized(width, height)
     ds = SyntheticDataset(seed, rows * cols, cam, scene)
     tiles = []

@@ -25,8 +25,9 @@ def open_dataset(data: str, split: str, meta: CheckpointMeta, n: int | None = No
         if split not in SPLIT_SEEDS and seed is None:
             raise UserError(f"--split {split!r}: unknown synthetic split (expected one of {', '.join(SPLIT_SEEDS)})")
         cam = Camera.speed().resized(meta.preprocessing.input_width, meta.preprocessing.input_height)
-        return SyntheticDataset(SPLIT_SEEDS.get(split, 0) if seed is None else seed, n or DEFAULT_SYNTHETIC_IMAGES,
-                                cam, scene_of(meta))
+        return SyntheticDataset(
+            SPLIT_SEEDS.get(split, 0) if seed is None else seed, n or DEFAULT_SYNTHETIC_IMAGES, cam, scene_of(meta)
+        )
     from murso_edge.data.speed import SpeedDataset, Subset
 
     ds = SpeedDataset(Path(data), split)

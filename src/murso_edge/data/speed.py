@@ -33,8 +33,15 @@ def is_speedplus(root: Path) -> bool:
 def _speedplus_camera(path: Path) -> Camera:
     try:
         c = json.loads(path.read_text())
-        return Camera(int(c["Nu"]), int(c["Nv"]), float(c["fx"]), float(c["fy"]), float(c["ppx"]),
-                      float(c["ppy"]), tuple(float(v) for v in np.ravel(c.get("distCoeffs", []))))
+        return Camera(
+            int(c["Nu"]),
+            int(c["Nv"]),
+            float(c["fx"]),
+            float(c["fy"]),
+            float(c["ppx"]),
+            float(c["ppy"]),
+            tuple(float(v) for v in np.ravel(c.get("distCoeffs", []))),
+        )
     except (KeyError, ValueError, TypeError, json.JSONDecodeError) as exc:
         raise UserError(f"{path}: bad camera file ({exc.__class__.__name__}: {exc})") from None
 
@@ -51,7 +58,9 @@ def _split_paths(root: Path, split: str) -> tuple[Path, Path, Camera]:
     return root / f"{split}.json", root / "images" / split, Camera.speed()
 
 
-def _parse_entries(path: Path, images: Path, labelled: bool | None) -> list[tuple[str, np.ndarray | None, np.ndarray | None]]:
+def _parse_entries(
+    path: Path, images: Path, labelled: bool | None
+) -> list[tuple[str, np.ndarray | None, np.ndarray | None]]:
     try:
         entries = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
@@ -161,8 +170,9 @@ def write_speed_folder(out: Path | str, samples, split: str = "train", quality: 
         if not ok:
             raise RuntimeError(f"could not encode {s.name}")
         (img_dir / s.name).write_bytes(buf.tobytes())
-        labels.append({"filename": s.name, "q_vbs2tango": [float(v) for v in s.q],
-                       "r_Vo2To_vbs_true": [float(v) for v in s.t]})
+        labels.append(
+            {"filename": s.name, "q_vbs2tango": [float(v) for v in s.q], "r_Vo2To_vbs_true": [float(v) for v in s.t]}
+        )
     tmp = out / f".{split}.json.tmp"
     tmp.write_text(json.dumps(labels, indent=1))
     os.replace(tmp, out / f"{split}.json")

@@ -53,9 +53,12 @@ def _box_faces(extent: tuple[tuple[float, float], ...]) -> list[tuple[np.ndarray
     (x0, x1), (y0, y1), (z0, z1) = extent
     c = np.array([[x, y, z] for x in (x0, x1) for y in (y0, y1) for z in (z0, z1)])
     idx = {  # corner index = 4*ix + 2*iy + iz
-        (0, -1): [0, 1, 3, 2], (0, 1): [4, 6, 7, 5],
-        (1, -1): [0, 4, 5, 1], (1, 1): [2, 3, 7, 6],
-        (2, -1): [0, 2, 6, 4], (2, 1): [1, 5, 7, 3],
+        (0, -1): [0, 1, 3, 2],
+        (0, 1): [4, 6, 7, 5],
+        (1, -1): [0, 4, 5, 1],
+        (1, 1): [2, 3, 7, 6],
+        (2, -1): [0, 2, 6, 4],
+        (2, 1): [1, 5, 7, 3],
     }
     faces = []
     for (axis, sign), ids in idx.items():
@@ -111,8 +114,9 @@ def _earth(rng: np.random.Generator, h: int, w: int, sun: np.ndarray) -> np.ndar
     return img
 
 
-def _shade(n_cam: np.ndarray, center: np.ndarray, sun: np.ndarray, albedo: float, spec: float,
-           shin: float, ambient: float) -> float:
+def _shade(
+    n_cam: np.ndarray, center: np.ndarray, sun: np.ndarray, albedo: float, spec: float, shin: float, ambient: float
+) -> float:
     view = -center / np.linalg.norm(center)
     diffuse = max(0.0, float(n_cam @ sun))
     half = sun + view
@@ -182,8 +186,7 @@ def render(
     return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8), mask
 
 
-def _panel_grid(img: np.ndarray, corners: np.ndarray, q: np.ndarray, t: np.ndarray, cam: Camera,
-                val: float) -> None:
+def _panel_grid(img: np.ndarray, corners: np.ndarray, q: np.ndarray, t: np.ndarray, cam: Camera, val: float) -> None:
     """Cell grid on the panel's top face: lighter lines between darker cells."""
     (x0, x1), (y0, y1), (_, z) = PANEL
     lines = [((x, y0, z), (x, y1, z)) for x in np.linspace(x0, x1, PANEL_CELLS[0] + 1)[1:-1]]
@@ -195,7 +198,9 @@ def _panel_grid(img: np.ndarray, corners: np.ndarray, q: np.ndarray, t: np.ndarr
         cv2.line(img, tuple(a), tuple(b), line_val, 1, cv2.LINE_8, shift=4)
 
 
-def render_sample(seed: int, index: int, cam: Camera, spec: SceneSpec = SceneSpec()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def render_sample(
+    seed: int, index: int, cam: Camera, spec: SceneSpec = SceneSpec()
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Image ``index`` of split ``seed``: (uint8 image (H, W), q (4,), t (3,)). A pure function of its arguments."""
     rng = np.random.default_rng([int(seed), int(index)])
     q, t = sample_pose(rng, spec, cam)

@@ -31,9 +31,15 @@ def export_onnx(model: torch.nn.Module, meta: CheckpointMeta, opset: int = 17) -
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
-            model, (x,), buf, input_names=[INPUT_NAME], output_names=list(OUTPUT_NAMES),
+            model,
+            (x,),
+            buf,
+            input_names=[INPUT_NAME],
+            output_names=list(OUTPUT_NAMES),
             dynamic_axes={INPUT_NAME: {0: "batch"}, **{o: {0: "batch"} for o in OUTPUT_NAMES}},
-            opset_version=opset, do_constant_folding=True, dynamo=False,
+            opset_version=opset,
+            do_constant_folding=True,
+            dynamo=False,
         )
     proto = onnx.load_from_string(buf.getvalue())
     set_meta(proto, meta)

@@ -17,7 +17,7 @@ from typing import Any
 import torch
 
 from murso_edge.errors import UserError
-from murso_edge.model.ursonet import ModelConfig, MobileURSONet
+from murso_edge.model.ursonet import MobileURSONet, ModelConfig
 
 FORMAT = "murso-edge-checkpoint"
 FORMAT_VERSION = 1

@@ -24,7 +24,11 @@ def time_interleaved(fns: dict[str, Callable[[], object]], runs: int = 30, warmu
             fn()
             samples[k].append((time.perf_counter() - t0) * 1e3)
     return {
-        k: {"median_ms": float(np.median(v)), "p90_ms": float(np.percentile(v, 90)), "min_ms": float(np.min(v)),
-            "runs": runs}
+        k: {
+            "median_ms": float(np.median(v)),
+            "p90_ms": float(np.percentile(v, 90)),
+            "min_ms": float(np.min(v)),
+            "runs": runs,
+        }
         for k, v in samples.items()
     }

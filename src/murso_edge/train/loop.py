@@ -27,7 +27,13 @@ from murso_edge.data.preprocess import to_input
 from murso_edge.data.synthetic import SyntheticDataset
 from murso_edge.errors import UserError
 from murso_edge.evaluate import evaluate_predictor
-from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing, atomic_torch_save, checkpoint_dict, save_checkpoint
+from murso_edge.model.checkpoint import (
+    CheckpointMeta,
+    Preprocessing,
+    atomic_torch_save,
+    checkpoint_dict,
+    save_checkpoint,
+)
 from murso_edge.model.ursonet import MobileURSONet, encode_position
 from murso_edge.train.losses import orientation_loss, position_loss
 from murso_edge.train.recipe import TrainRecipe
@@ -129,8 +135,10 @@ def train(recipe: TrainRecipe, resume: bool = False, max_images: int | None = No
     model = model.to(memory_format=mem)
     params_decay = [p for n, p in model.named_parameters() if p.ndim > 1]
     params_no = [p for n, p in model.named_parameters() if p.ndim <= 1]
-    groups = [{"params": params_decay, "weight_decay": recipe.optim.weight_decay},
-              {"params": params_no, "weight_decay": 0.0}]
+    groups = [
+        {"params": params_decay, "weight_decay": recipe.optim.weight_decay},
+        {"params": params_no, "weight_decay": 0.0},
+    ]
     if recipe.optim.name == "sgd":
         opt: torch.optim.Optimizer = torch.optim.SGD(groups, lr=recipe.optim.lr, momentum=recipe.optim.momentum)
     else:
@@ -203,15 +211,14 @@ def train(recipe: TrainRecipe, resume: bool = False, max_images: int | None = No
         run_loss["n"] += bsz
         bar.update(bsz)
         seen = state["images_seen"]
-        crossed = lambda every: seen // every > before // every  # noqa: E731
-        if crossed(recipe.val_every_images) or seen >= recipe.total_images:
+        if _crossed(before, seen, recipe.val_every_images) or seen >= recipe.total_images:
             row = _validate(model, val_data, pre, device, recipe, state, run_loss, lr)
             state["log"].append(row)
             run_loss = {"ori": 0.0, "pos": 0.0, "n": 0}
             _write_log(out, state["log"])
             bar.write(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}))
             model.train()
-        if crossed(recipe.checkpoint_every_images) or seen >= stop_at:
+        if _crossed(before, seen, recipe.checkpoint_every_images) or seen >= stop_at:
             checkpoint(last)
     bar.close()
     if state["images_seen"] >= recipe.total_images:
@@ -219,6 +226,11 @@ def train(recipe: TrainRecipe, resume: bool = False, max_images: int | None = No
         save_checkpoint(model.to(memory_format=torch.contiguous_format).cpu(), meta, out / "model.pt")
         return out / "model.pt"
     return last
+
+
+def _crossed(before: int, after: int, every: int) -> bool:
+    """True when a multiple of ``every`` lies in (before, after]: periodic work keyed on images, not steps."""
+    return after // every > before // every
 
 
 def _tty() -> bool:
