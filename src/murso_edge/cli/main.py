@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -257,6 +258,131 @@ def calib_list(
     cs = stratified_speed_list(data, split, n, seed)
     write_calibration_set(cs, out)
     console.print(f"wrote {out}: {cs.description}")
+
+
+@app.command()
+@user_errors
+def inspect(
+    model: Path = typer.Argument(..., help="ONNX model (float or QDQ int8)."),
+    json_out: Path | None = typer.Option(None, "--json", help="Write the analysis as JSON here."),
+    target: str | None = typer.Option(None, "--target", help="Also print the estimated latency on this target."),
+) -> None:
+    """Per-layer parameters, bytes at deployed precision, MACs, and peak activation memory of an ONNX model."""
+    from murso_edge.budget.graph import analyse
+    from murso_edge.budget.targets import load_target
+
+    if not model.is_file():
+        raise UserError(f"{model}: model file not found")
+    try:
+        rep = analyse(model)
+    except Exception as exc:  # noqa: BLE001 - any file onnx cannot analyse is the user's input problem
+        raise UserError(f"{model}: cannot analyse ONNX model ({type(exc).__name__}: {exc})") from None
+    t = Table(title=f"{model.name} ({'QDQ int8' if rep.quantized else 'float'}), input {list(rep.input_shape)}")
+    for col in ("#", "layer (module)", "op", "precision", "params", "bytes", "MACs", "output"):
+        t.add_column(col, justify="right" if col not in ("layer (module)", "op") else "left")
+    for i, layer in enumerate(rep.layers):
+        t.add_row(
+            str(i),
+            layer.module,
+            layer.op,
+            layer.precision,
+            f"{layer.params:,}",
+            f"{layer.param_bytes:,}",
+            f"{layer.macs:,}",
+            "x".join(map(str, layer.out_shape)),
+        )
+    t.add_row("", "TOTAL", "", "", f"{rep.params:,}", f"{rep.param_bytes:,}", f"{rep.macs:,}", "")
+    console.print(t)
+    console.print(f"peak activation memory: {rep.peak_activation_bytes:,} B (at {rep.peak_at})")
+    if target:
+        prof = load_target(target)
+        ms = prof.estimate_latency_ms(rep.macs, "int8" if rep.quantized else "fp32")
+        console.print(f"ESTIMATED latency on {prof.name} ({prof.cpu}, {prof.clock_mhz:g} MHz): {ms:.1f} ms")
+    if json_out:
+        write_json_atomic(json_out, rep.to_dict())
+
+
+@app.command()
+def gate(
+    report: Path = typer.Option(..., "--report", help="report.json written by murso-edge quantize."),
+    target: str = typer.Option(..., "--target", help="Target profile name (recipes/targets/) or YAML path."),
+    budget: Path = typer.Option(Path("recipes/budgets/default.yaml"), "--budget", help="Budget YAML."),
+    set_: list[str] = typer.Option([], "--set", help="Override a budget field, e.g. defaults.latency_ms_max=50."),
+    out_dir: Path | None = typer.Option(
+        None, "--out-dir", help="Where gate.json, gate.md, junit.xml go (default: <report folder>/gate-<target>)."
+    ),
+) -> None:
+    """Check ESA degradation, memory and estimated latency against a budget: exit 0 pass, 1 exceeded, 2 error."""
+    from murso_edge.budget.gate import evaluate_gate, gate_markdown, load_budget, write_gate_outputs
+    from murso_edge.budget.targets import load_target
+
+    try:
+        prof = load_target(target)
+        bud = load_budget(budget, set_)
+        g = evaluate_gate(report, prof, bud)
+        paths = write_gate_outputs(g, out_dir or report.parent / f"gate-{prof.name}")
+    except UserError as exc:
+        typer.echo(f"murso-edge: error: gate could not evaluate: {exc}", err=True)
+        raise typer.Exit(2) from None
+    except Exception as exc:  # noqa: BLE001 - fail closed: never pass because the gate broke
+        typer.echo(f"murso-edge: error: gate could not evaluate: {type(exc).__name__}: {exc}", err=True)
+        raise typer.Exit(2) from None
+    t = Table(title=f"gate on {prof.name}: {'PASSED' if g['passed'] else 'FAILED'}")
+    for col in ("check", "status", "measured", "limit", "margin"):
+        t.add_column(col, justify="left" if col == "check" else "right")
+    from murso_edge.budget.gate import _fmt
+
+    for c in g["checks"]:
+        t.add_row(
+            c["description"],
+            c["status"].upper(),
+            _fmt(c["value"], c["unit"]),
+            _fmt(c["limit"], c["unit"]),
+            _fmt(c["margin"], c["unit"]) if c["margin"] is not None else "-",
+        )
+    console.print(t)
+    console.print(f"{g['note']}; wrote {', '.join(str(p) for p in paths.values())}")
+    if os.environ.get("GITHUB_STEP_SUMMARY"):
+        with open(os.environ["GITHUB_STEP_SUMMARY"], "a") as f:
+            f.write(gate_markdown(g))
+    raise typer.Exit(0 if g["passed"] else 1)
+
+
+@app.command("fit-table")
+@user_errors
+def fit_table(
+    input_size: str = typer.Option("192x120", "--input-size", help="WxH the network runs at."),
+    targets: list[str] = typer.Option([], "--target", help="Targets (default: all shipped profiles)."),
+    json_out: Path | None = typer.Option(None, "--json"),
+) -> None:
+    """Which Mobile-URSONet variants fit each target's L2 and OCM at int8 (weights; peak activations shown too)."""
+    from murso_edge.budget.fit import variant_fit
+
+    try:
+        w, h = (int(v) for v in input_size.lower().split("x"))
+    except ValueError:
+        raise UserError(f"--input-size {input_size!r}: expected WIDTHxHEIGHT") from None
+    rows, profiles = variant_fit(w, h, targets or None)
+    t = Table(title=f"int8 fit at {w}x{h} (weights = int8 + int32 bias + QDQ scales; activations 1 B)")
+    cols = ("variant", "params", "int8 weights (B)", "ori head (B)", "peak act. (B)", "MACs")
+    for col in (*cols, *[p.name for p in profiles]):
+        t.add_column(col, justify="right")
+    yn = {True: "yes", False: "no"}
+    for r in rows:
+        cells = [
+            f"{yn[f['fits_l2']]}/{yn[f['fits_ocm']]}/{yn[f['fits_model_memory']]} "
+            f"(head {yn[f['head_fits_l2']]}/{yn[f['head_fits_ocm']]})"
+            for f in r["fit"].values()
+        ]
+        nums = ("params", "int8_param_bytes", "int8_orientation_head_bytes", "int8_peak_activation_bytes", "macs")
+        t.add_row(r["variant"], *(f"{r[k]:,}" for k in nums), *cells)
+    console.print(t)
+    console.print(
+        "cells: whole int8 network fits L2 / OCM / the model's DDR share (weights + peak activations); "
+        "(orientation head alone fits L2 / OCM)"
+    )
+    if json_out:
+        write_json_atomic(json_out, rows)
 
 
 def main() -> None:

@@ -23,8 +23,13 @@ INPUT_NAME = "image"
 OUTPUT_NAMES = ("pos", "ori")
 
 
-def export_onnx(model: torch.nn.Module, meta: CheckpointMeta, opset: int = 17) -> onnx.ModelProto:
-    """Trace ``model`` (eval mode, batch dimension dynamic) to an ONNX ModelProto with metadata attached."""
+def export_onnx(
+    model: torch.nn.Module, meta: CheckpointMeta, opset: int = 17, keep_batchnorm: bool = False
+) -> onnx.ModelProto:
+    """Trace ``model`` (eval mode, batch dimension dynamic) to an ONNX ModelProto with metadata attached.
+
+    ``keep_batchnorm`` keeps BatchNormalization nodes (no constant folding), for analysing the unfused network.
+    """
     model = model.eval()
     x = torch.zeros(1, 3, meta.preprocessing.input_height, meta.preprocessing.input_width)
     buf = io.BytesIO()
@@ -38,7 +43,8 @@ def export_onnx(model: torch.nn.Module, meta: CheckpointMeta, opset: int = 17) -
             output_names=list(OUTPUT_NAMES),
             dynamic_axes={INPUT_NAME: {0: "batch"}, **{o: {0: "batch"} for o in OUTPUT_NAMES}},
             opset_version=opset,
-            do_constant_folding=True,
+            do_constant_folding=not keep_batchnorm,
+            training=torch.onnx.TrainingMode.PRESERVE if keep_batchnorm else torch.onnx.TrainingMode.EVAL,
             dynamo=False,
         )
     proto = onnx.load_from_string(buf.getvalue())

@@ -1,0 +1,17 @@
+# Target profile: Zynq UltraScale+ ZU3EG (e.g. Ultra96). Latency figures derived from it are ESTIMATES (see throughput.calibration).
+name: zu3eg
+description: "Zynq UltraScale+ ZU3EG (e.g. Ultra96)"
+cpu: "4x ARM Cortex-A53 (ARMv8.0-A, 64-bit) + 2x Cortex-R5F"
+cores: 4
+clock_mhz: 1200
+l2_bytes: 1048576        # 1024 KiB shared
+ocm_bytes: 262144       # on-chip memory, 256 KiB
+ddr_bytes: 2147483648
+model_ddr_share: 0.25        # share of DDR the flight software grants the pose network (a default: set yours)
+simd: "NEON (no sdot)"
+throughput:
+  fp32_gmacs: 2.27
+  int8_gmacs: 3.632
+  reference_clock_mhz: 1200
+  calibration: "fp32: MobileNet-v2 (300 M MACs at 224x224) runs in 132 ms on a Cortex-A53 with TVM (Mobile-URSONet paper, Table II; Ultra96 ZU3EG at 1.2 GHz): 300e6 / 0.132 s = 2.27 GMAC/s. int8: ASSUMED 1.6x fp32 (ARMv8.0 NEON without sdot); not measured on a board."
+sources: "Cores, L2 (A53: 1 MB) and OCM (256 KB) from ../shared/reference/targets.md; clocks and DDR sizes are vendor-table values recalled there, not re-read: override them in your own profile."

@@ -1,0 +1,219 @@
+"""``murso-edge gate``: check a quantize report and its int8 artifact against a budget on a target; fail closed.
+
+Exit codes: 0 every check passes, 1 a budget is exceeded, 2 the gate could not evaluate (missing or malformed
+report, artifact whose hash does not match the report, unknown target, bad budget file). Measured values come
+from ``report.json`` (ESA degradation, measured on the artifact) and from the static analysis of the artifact
+itself (parameter bytes, peak activation bytes, MACs -> estimated latency on the target profile).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+from xml.sax.saxutils import escape
+
+from pydantic import BaseModel, ConfigDict
+
+from murso_edge.budget.graph import analyse
+from murso_edge.budget.targets import TargetProfile
+from murso_edge.config import load_config
+from murso_edge.errors import UserError
+
+Limit = float | int | str | None
+
+
+class Limits(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    esa_rel_max: float | None = None
+    esa_abs_max: float | None = None
+    param_bytes_max: Limit = None
+    peak_activation_bytes_max: Limit = None
+    latency_ms_max: float | None = None
+
+
+class Budget(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    description: str = ""
+    defaults: Limits = Limits()
+    targets: dict[str, Limits] = {}
+
+    def limits_for(self, target: str) -> Limits:
+        merged = self.defaults.model_dump()
+        if target in self.targets:
+            merged.update(self.targets[target].model_dump(exclude_none=True))
+        return Limits(**merged)
+
+
+CHECKS = (
+    # (check id, limit field, unit, description)
+    ("esa_degradation_rel", "esa_rel_max", "ratio", "relative ESA degradation int8 vs float"),
+    ("esa_degradation_abs", "esa_abs_max", "ESA", "absolute ESA degradation int8 vs float"),
+    ("param_bytes", "param_bytes_max", "B", "parameter memory at deployed precision"),
+    ("peak_activation_bytes", "peak_activation_bytes_max", "B", "peak activation memory of one inference"),
+    ("latency_ms_estimate", "latency_ms_max", "ms", "ESTIMATED latency on the target (MACs / calibrated rate)"),
+)
+
+
+def _report(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise UserError(f"{path}: report not found")
+    try:
+        rep = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: malformed report ({type(exc).__name__})") from None
+    needed = {"degradation": ("esa_rel", "esa_abs"), "float": ("esa",), "int8": ("esa",), "files": ("model_int8.onnx",)}
+    for sect, keys in needed.items():
+        if not isinstance(rep.get(sect), dict):
+            raise UserError(f"{path}: malformed report: missing section '{sect}'")
+        for k in keys:
+            if k not in rep[sect]:
+                raise UserError(f"{path}: malformed report: missing field '{sect}.{k}'")
+    for k in ("esa_rel", "esa_abs"):
+        v = rep["degradation"][k]
+        if not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise UserError(f"{path}: malformed report: 'degradation.{k}' is not a finite number")
+    return rep
+
+
+def _artifact(report_path: Path, rep: dict[str, Any]) -> Path:
+    from murso_edge.compress.pipeline import sha256_file
+
+    art = report_path.parent / "model_int8.onnx"
+    if not art.is_file():
+        raise UserError(f"{art}: int8 artifact named in the report not found")
+    want = rep["files"]["model_int8.onnx"].get("sha256")
+    if want != sha256_file(art):
+        raise UserError(f"{art}: sha256 differs from the report's (artifact changed after quantize?)")
+    return art
+
+
+def _resolve_limit(value: Limit, target: TargetProfile, name: str) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, str):
+        try:
+            return float(target.memory(value))
+        except UserError as exc:
+            raise UserError(f"budget field '{name}': {exc}") from None
+    return float(value)
+
+
+def evaluate_gate(report_path: Path, target: TargetProfile, budget: Budget) -> dict[str, Any]:
+    rep = _report(report_path)
+    art = _artifact(report_path, rep)
+    graph = analyse(art)
+    precision = "int8" if graph.quantized else "fp32"
+    measured = {
+        "esa_degradation_rel": rep["degradation"]["esa_rel"],
+        "esa_degradation_abs": rep["degradation"]["esa_abs"],
+        "param_bytes": graph.param_bytes,
+        "peak_activation_bytes": graph.peak_activation_bytes,
+        "latency_ms_estimate": target.estimate_latency_ms(graph.macs, precision),
+    }
+    limits = budget.limits_for(target.name)
+    checks = []
+    for cid, field, unit, desc in CHECKS:
+        limit = _resolve_limit(getattr(limits, field), target, field)
+        value = float(measured[cid])
+        if limit is None:
+            status, margin = "skipped", None
+        else:
+            status = "pass" if value <= limit else "fail"
+            margin = limit - value
+        checks.append(
+            {
+                "id": cid,
+                "description": desc,
+                "unit": unit,
+                "value": value,
+                "limit": limit,
+                "limit_spec": getattr(limits, field),
+                "margin": margin,
+                "status": status,
+            }
+        )
+    return {
+        "report": str(report_path),
+        "artifact": str(art),
+        "target": target.name,
+        "target_description": target.description,
+        "passed": all(c["status"] != "fail" for c in checks),
+        "checks": checks,
+        "graph": {"macs": graph.macs, "params": graph.params, "precision": precision},
+        "note": "latency is an estimate from the target profile's calibrated MAC rate, not a board measurement",
+    }
+
+
+def load_budget(path: Path, overrides: list[str]) -> Budget:
+    return load_config(Budget, path, overrides)
+
+
+def _fmt(v: float | None, unit: str) -> str:
+    if v is None:
+        return "-"
+    if unit == "B":
+        return f"{v:,.0f} B"
+    if unit == "ratio":
+        return f"{100 * v:+.3f} %"
+    if unit == "ms":
+        return f"{v:.1f} ms"
+    return f"{v:+.5f}"
+
+
+def gate_markdown(g: dict[str, Any]) -> str:
+    icon = {"pass": "PASS", "fail": "FAIL", "skipped": "skip"}
+    lines = [
+        f"### murso-edge gate: {'PASSED' if g['passed'] else 'FAILED'} on `{g['target']}` ({g['target_description']})",
+        "",
+        "| check | status | measured | limit | margin |",
+        "|---|---|---|---|---|",
+    ]
+    for c in g["checks"]:
+        lines.append(
+            f"| {c['description']} | {icon[c['status']]} | {_fmt(c['value'], c['unit'])} | "
+            f"{_fmt(c['limit'], c['unit'])} | {_fmt(c['margin'], c['unit']) if c['margin'] is not None else '-'} |"
+        )
+    lines += ["", f"Artifact `{g['artifact']}`, {g['graph']['macs']:,} MACs per frame. {g['note']}.", ""]
+    return "\n".join(lines)
+
+
+def gate_junit(g: dict[str, Any]) -> str:
+    fails = sum(c["status"] == "fail" for c in g["checks"])
+    skipped = sum(c["status"] == "skipped" for c in g["checks"])
+    out = [
+        f'<?xml version="1.0" encoding="UTF-8"?>',
+        f'<testsuite name="murso-edge-gate.{escape(g["target"])}" tests="{len(g["checks"])}" failures="{fails}" '
+        f'skipped="{skipped}" errors="0">',
+    ]
+    for c in g["checks"]:
+        out.append(f'  <testcase classname="murso_edge.gate.{escape(g["target"])}" name="{escape(c["id"])}">')
+        text = f"measured {_fmt(c['value'], c['unit'])}, limit {_fmt(c['limit'], c['unit'])}"
+        if c["status"] == "fail":
+            out.append(
+                f'    <failure message="{escape(text, {chr(34): "&quot;"})}">{escape(c["description"])}</failure>'
+            )
+        elif c["status"] == "skipped":
+            out.append("    <skipped/>")
+        out.append(f"    <system-out>{escape(text)}</system-out>")
+        out.append("  </testcase>")
+    out.append("</testsuite>")
+    return "\n".join(out) + "\n"
+
+
+def write_gate_outputs(g: dict[str, Any], out_dir: Path) -> dict[str, Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = {"gate.json": json.dumps(g, indent=2) + "\n", "gate.md": gate_markdown(g), "junit.xml": gate_junit(g)}
+    paths = {}
+    for name, text in files.items():
+        fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{name}.", suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, out_dir / name)
+        paths[name] = out_dir / name
+    return paths

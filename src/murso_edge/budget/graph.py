@@ -1,0 +1,244 @@
+"""Static analysis of an ONNX model (float or QDQ int8) at its deployed precision.
+
+Per layer and in total: parameters, parameter bytes (int8 weights, int32 biases, fp32 scales, zero points, or fp32
+everything in a float graph), multiply-accumulates at batch 1, and the peak activation memory of one inference:
+walking the nodes in their (topological) order, the largest total size of tensors alive at once, each at the
+precision it is stored in on the target (1 byte where the QDQ graph quantizes it, else 4).
+
+Quantize/Dequantize pairs are looked through: in a QDQ graph the runtime fuses them into QLinear* kernels, so the
+logical tensors are the float ones between compute nodes, stored as int8/uint8 where a QuantizeLinear consumes them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnx import numpy_helper
+
+from murso_edge.compress.ptq import module_path
+
+PARAM_OPS = ("Conv", "Gemm", "MatMul", "BatchNormalization")
+PASS_THROUGH = ("Identity",)
+FUSED_ACTIVATIONS = ("Relu", "Clip")
+
+
+@dataclass
+class LayerInfo:
+    name: str
+    op: str
+    module: str
+    params: int
+    param_bytes: int
+    macs: int
+    out_shape: tuple[int, ...]
+    precision: str  # "int8" (quantized weights) or "fp32"
+
+
+@dataclass
+class GraphReport:
+    layers: list[LayerInfo] = field(default_factory=list)
+    params: int = 0
+    param_bytes: int = 0
+    macs: int = 0
+    peak_activation_bytes: int = 0
+    peak_at: str = ""
+    quantized: bool = False
+    input_shape: tuple[int, ...] = ()
+
+    def to_dict(self) -> dict:
+        return {
+            "params": self.params,
+            "param_bytes": self.param_bytes,
+            "macs": self.macs,
+            "peak_activation_bytes": self.peak_activation_bytes,
+            "peak_at": self.peak_at,
+            "quantized": self.quantized,
+            "input_shape": list(self.input_shape),
+            "layers": [vars(x) | {"out_shape": list(x.out_shape)} for x in self.layers],
+        }
+
+
+def _with_batch_one(proto: onnx.ModelProto) -> onnx.ModelProto:
+    proto = onnx.ModelProto.FromString(proto.SerializeToString())
+    for vi in list(proto.graph.input) + list(proto.graph.output):
+        dims = vi.type.tensor_type.shape.dim
+        if dims and not dims[0].HasField("dim_value"):
+            dims[0].dim_value = 1
+    return onnx.shape_inference.infer_shapes(proto, strict_mode=False)
+
+
+def _shapes(proto: onnx.ModelProto) -> dict[str, tuple[int, ...]]:
+    out = {}
+    for vi in list(proto.graph.value_info) + list(proto.graph.input) + list(proto.graph.output):
+        t = vi.type.tensor_type
+        if t.HasField("shape"):
+            out[vi.name] = tuple(d.dim_value if d.HasField("dim_value") else 1 for d in t.shape.dim)
+    return out
+
+
+def _elem_size(elem_type: int) -> int:
+    return int(np.dtype(onnx.helper.tensor_dtype_to_np_dtype(elem_type)).itemsize)
+
+
+def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
+    """Analyse ``model`` (a path or a ModelProto) at batch 1."""
+    proto = onnx.load(str(model)) if not isinstance(model, onnx.ModelProto) else model
+    proto = _with_batch_one(proto)
+    g = proto.graph
+    shapes = _shapes(proto)
+    consts: dict[str, np.ndarray] = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+    for n in g.node:
+        if n.op_type == "Constant":
+            for a in n.attribute:
+                if a.name == "value":
+                    consts[n.output[0]] = numpy_helper.to_array(a.t)
+    producer = {o: n for n in g.node for o in n.output}
+
+    # alias: a tensor name -> the logical tensor it stands for (through Identity and Q->DQ pairs)
+    alias: dict[str, str] = {}
+    quantized_acts: set[str] = set()
+    dq_weight: dict[str, tuple[str, str, str | None]] = {}  # DQ output -> (int weight, scale, zero point)
+    consumers: dict[str, int] = {}
+    for n in g.node:
+        for t in n.input:
+            consumers[t] = consumers.get(t, 0) + 1
+    for n in g.node:
+        if n.op_type in FUSED_ACTIVATIONS and consumers.get(n.input[0], 0) == 1:
+            # runtimes fuse ReLU/Clip into the producing conv: no separate tensor is stored
+            alias[n.output[0]] = alias.get(n.input[0], n.input[0])
+        elif n.op_type in PASS_THROUGH:
+            alias[n.output[0]] = alias.get(n.input[0], n.input[0])
+        elif n.op_type == "DequantizeLinear":
+            src = n.input[0]
+            if src in consts or alias.get(src, src) in consts:
+                dq_weight[n.output[0]] = (alias.get(src, src), n.input[1], n.input[2] if len(n.input) > 2 else None)
+            else:
+                p = producer.get(src)
+                if p is not None and p.op_type == "QuantizeLinear":
+                    real = alias.get(p.input[0], p.input[0])
+                    alias[n.output[0]] = real
+                    quantized_acts.add(real)
+
+    def resolve(name: str) -> str:
+        return alias.get(name, name)
+
+    def const_of(name: str) -> np.ndarray | None:
+        name = resolve(name)
+        if name in consts:
+            return consts[name]
+        if name in dq_weight:
+            return consts.get(dq_weight[name][0])
+        return None
+
+    def param_cost(name: str) -> tuple[int, int, bool]:
+        """(parameter count, stored bytes, quantized?) of one weight/bias input."""
+        name = resolve(name)
+        if name in dq_weight:
+            w, s, z = dq_weight[name]
+            nbytes = consts[w].nbytes + consts[resolve(s)].nbytes + (consts[resolve(z)].nbytes if z else 0)
+            return int(consts[w].size), int(nbytes), True
+        if name in consts:
+            return int(consts[name].size), int(consts[name].nbytes), False
+        return 0, 0, False
+
+    rep = GraphReport()
+    first_in = g.input[0].name
+    rep.input_shape = shapes.get(first_in, ())
+    rep.quantized = any(n.op_type == "QuantizeLinear" for n in g.node)
+    compute = [n for n in g.node if n.op_type not in ("Constant", "QuantizeLinear", "DequantizeLinear", *PASS_THROUGH)]
+
+    for n in compute:
+        if n.op_type not in PARAM_OPS:
+            continue
+        inputs = list(n.input[1:])
+        if n.op_type == "MatMul" and const_of(n.input[1]) is None:
+            continue
+        counts = [param_cost(i) for i in inputs if i]
+        if n.op_type == "BatchNormalization":  # scale and B are parameters; mean/var are stored state
+            params = sum(c[0] for c in counts[:2])
+        else:
+            params = sum(c[0] for c in counts)
+        nbytes = sum(c[1] for c in counts)
+        out_shape = shapes.get(n.output[0], ())
+        macs = _macs(n, out_shape, const_of(n.input[1]))
+        q = any(c[2] for c in counts)
+        rep.layers.append(
+            LayerInfo(n.name, n.op_type, module_path(n.name), params, nbytes, macs, out_shape, "int8" if q else "fp32")
+        )
+    rep.params = sum(x.params for x in rep.layers)
+    rep.param_bytes = sum(x.param_bytes for x in rep.layers)
+    rep.macs = sum(x.macs for x in rep.layers)
+
+    def act_bytes(name: str) -> int:
+        shp = shapes.get(name)
+        if shp is None:
+            return 0
+        elems = int(np.prod(shp)) if shp else 1
+        if name in quantized_acts:
+            return elems
+        vi_type = next(
+            (v.type.tensor_type.elem_type for v in [*g.value_info, *g.input, *g.output] if v.name == name),
+            onnx.TensorProto.FLOAT,
+        )
+        return elems * _elem_size(vi_type)
+
+    rep.peak_activation_bytes, rep.peak_at = _peak_memory(
+        compute, resolve, set(consts) | set(dq_weight), act_bytes, [o.name for o in g.output], first_in
+    )
+    return rep
+
+
+def _macs(n: onnx.NodeProto, out_shape: tuple[int, ...], w: np.ndarray | None) -> int:
+    if w is None or not out_shape:
+        return 0
+    if n.op_type == "Conv":
+        # each output element needs (C_in / groups) * kh * kw multiply-accumulates = weight elements per filter
+        return int(np.prod(out_shape)) * int(np.prod(w.shape[1:]))
+    if n.op_type == "Gemm":
+        trans_b = next((a.i for a in n.attribute if a.name == "transB"), 0)
+        k = w.shape[1] if trans_b else w.shape[0]
+        return int(np.prod(out_shape)) * int(k)
+    if n.op_type == "MatMul":
+        return int(np.prod(out_shape)) * int(w.shape[-2])
+    return 0
+
+
+def _peak_memory(compute, resolve, params: set[str], size, outputs: list[str], graph_input: str) -> tuple[int, str]:
+    """Largest sum of live activation tensors while executing nodes in order (inputs + outputs of the running
+    node, plus everything produced earlier and still needed later)."""
+    last_use: dict[str, int] = {}
+    for i, n in enumerate(compute):
+        for t in n.input:
+            if t:
+                last_use[resolve(t)] = i
+    for o in outputs:
+        last_use[resolve(o)] = len(compute)
+    live = {resolve(graph_input)}
+    peak, peak_at = 0, ""
+    for i, n in enumerate(compute):
+        live |= {resolve(o) for o in n.output if o}
+        current = sum(size(t) for t in live if t not in params)
+        if current > peak:
+            peak, peak_at = current, n.name
+        live = {t for t in live if last_use.get(t, -1) > i}
+    return int(peak), peak_at
+
+
+def estimate_int8(rep: GraphReport) -> tuple[int, int]:
+    """(parameter bytes, peak activation bytes) that a float graph would take once quantized like murso-edge's QDQ
+    artifacts (int8 weights, int32 biases, per-channel scales and zero points) with 1-byte activations. For planning (e.g. which variants fit L2) without calibrating each one."""
+    total = 0
+    for layer in rep.layers:
+        if layer.op == "BatchNormalization":
+            total += layer.param_bytes
+            continue
+        out_ch = layer.out_shape[1] if len(layer.out_shape) > 1 else 1
+        weights = layer.params - out_ch  # conv/gemm: weights + one bias per output channel
+        # onnxruntime's QDQ layout: int8 weights; per output channel a fp32 weight scale and int8 zero point,
+        # an int32 bias with its own fp32 scale and int32 zero point (17 bytes per channel)
+        total += weights + out_ch * (4 + 1 + 4 + 4 + 4)
+    act = rep.peak_activation_bytes // 4
+    return total, act

@@ -1,0 +1,83 @@
+"""Target profiles (``recipes/targets/*.yaml``): the onboard computer's memories and a calibrated throughput.
+
+Latency here is an **estimate**: multiply-accumulates per frame divided by an effective MAC rate, calibrated from
+published MobileNet-v2 latencies (~300 M MACs at 224x224) and scaled linearly with the clock. It says whether a
+model is in the right range for a core, not what it will measure on the board. Users add a profile by dropping
+a YAML file next to the shipped ones (or passing its path); no code changes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from murso_edge.config import load_config
+from murso_edge.errors import UserError
+
+TARGETS_DIR = Path(__file__).resolve().parents[3] / "recipes" / "targets"
+
+
+class Throughput(BaseModel):
+    """Effective multiply-accumulates per second of the whole CPU cluster at ``reference_clock_mhz``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    fp32_gmacs: float = Field(gt=0)
+    int8_gmacs: float = Field(gt=0)
+    reference_clock_mhz: float = Field(gt=0)
+    calibration: str  # where the figures come from (published latency, assumption for int8)
+
+
+class TargetProfile(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str
+    description: str = ""
+    cpu: str
+    cores: int = Field(ge=1)
+    clock_mhz: float = Field(gt=0)
+    l2_bytes: int = Field(gt=0)
+    ocm_bytes: int = Field(gt=0)
+    ddr_bytes: int = Field(gt=0)
+    model_ddr_share: float = Field(gt=0, le=1)  # fraction of DDR the flight software grants the model
+    simd: str = ""
+    throughput: Throughput
+    sources: str = ""
+
+    @property
+    def model_memory_bytes(self) -> int:
+        return int(self.ddr_bytes * self.model_ddr_share)
+
+    def estimate_latency_ms(self, macs: int, precision: str) -> float:
+        """Estimated latency of one frame (ms) at this profile's clock."""
+        rate = self.throughput.int8_gmacs if precision == "int8" else self.throughput.fp32_gmacs
+        rate *= self.clock_mhz / self.throughput.reference_clock_mhz
+        return macs / (rate * 1e9) * 1e3
+
+    def memory(self, field: str) -> int:
+        """A memory size by name, for budget limits written as ``l2``, ``ocm`` or ``model_memory``."""
+        table = {
+            "l2": self.l2_bytes,
+            "ocm": self.ocm_bytes,
+            "ddr": self.ddr_bytes,
+            "model_memory": self.model_memory_bytes,
+        }
+        if field not in table:
+            raise UserError(f"unknown memory name {field!r} (expected one of {', '.join(table)})")
+        return table[field]
+
+
+def available_targets() -> list[str]:
+    return sorted(p.stem for p in TARGETS_DIR.glob("*.yaml"))
+
+
+def load_target(name_or_path: str) -> TargetProfile:
+    """A shipped profile by name (``zu3eg``) or any profile YAML by path."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or p.exists():
+        return load_config(TargetProfile, p)
+    path = TARGETS_DIR / f"{name_or_path}.yaml"
+    if not path.is_file():
+        raise UserError(f"unknown target {name_or_path!r} (known: {', '.join(available_targets())}; or a YAML path)")
+    return load_config(TargetProfile, path)
