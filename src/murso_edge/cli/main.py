@@ -145,6 +145,8 @@ def synth(
     size: str = typer.Option("1920x1200", "--size", help="WxH of the images (intrinsics scaled)."),
     split: str = typer.Option("train", "--split", help="Split name: writes <split>.json and images/<split>/."),
     recipe: Path | None = typer.Option(None, "--scene", help="YAML file of scene fields (distance range, ...)."),
+    scene_from: Path | None = typer.Option(None, "--scene-from", help="Use the training scene of this checkpoint."),
+    ext: str = typer.Option("jpg", "--ext", help="jpg (as SPEED) or png (lossless)."),
 ) -> None:
     """Render a synthetic Tango data set in SPEED's format (readable by the SPEED reader)."""
     from tqdm import tqdm
@@ -158,11 +160,20 @@ def synth(
         w, h = (int(v) for v in size.lower().split("x"))
     except ValueError:
         raise UserError(f"--size {size!r}: expected WIDTHxHEIGHT, e.g. 1920x1200") from None
+    if ext not in ("jpg", "png"):
+        raise UserError(f"--ext {ext!r}: expected jpg or png")
+    if recipe and scene_from:
+        raise UserError("give at most one of --scene and --scene-from")
     scene = load_config(SceneSpec, recipe) if recipe else SceneSpec()
+    if scene_from:
+        from murso_edge.data.sources import scene_of
+        from murso_edge.model.checkpoint import load_checkpoint
+
+        scene = scene_of(load_checkpoint(scene_from)[1])
     cam = Camera.speed().resized(w, h)
     ds = SyntheticDataset(seed, n, cam, scene)
     samples = (ds[i] for i in tqdm(range(n), desc="render", unit="img"))
-    write_speed_folder(out, samples, split)
+    write_speed_folder(out, samples, split, ext=ext)
     console.print(f"wrote {n} images and {split}.json to {out}")
 
 
@@ -383,6 +394,51 @@ def fit_table(
     )
     if json_out:
         write_json_atomic(json_out, rows)
+
+
+@app.command()
+@user_errors
+def export(
+    recipe: Path = typer.Option(..., "--recipe", help="The quantize recipe whose output to bundle."),
+    out: Path = typer.Option(Path("bundle"), "--out", help="Bundle folder to write."),
+    target: str | None = typer.Option(None, "--target", help="Record this target profile in the manifest."),
+    set_: list[str] = typer.Option([], "--set", help="Override one recipe field."),
+) -> None:
+    """Write the deploy bundle: int8 model with in-graph decoding, pre-processing spec, runtime, manifest."""
+    from murso_edge.compress.recipe import QuantizeRecipe
+    from murso_edge.config import load_config
+    from murso_edge.export.bundle import export_bundle
+
+    cfg = load_config(QuantizeRecipe, recipe, set_)
+    man = export_bundle(cfg, out, target)
+    t = Table(title=f"bundle {out}")
+    t.add_column("file")
+    t.add_column("bytes", justify="right")
+    t.add_column("sha256")
+    for name, f in man["files"].items():
+        t.add_row(name, f"{f['bytes']:,}", f["sha256"][:16] + "...")
+    console.print(t)
+
+
+@app.command()
+@user_errors
+def score(
+    submission: Path = typer.Option(..., "--submission", help="Kelvins CSV (filename, qw, qx, qy, qz, x, y, z)."),
+    labels: Path | None = typer.Option(None, "--labels", help="SPEED-format label JSON to score against."),
+    reference: Path | None = typer.Option(None, "--reference", help="Another submission CSV to compare with."),
+    json_out: Path | None = typer.Option(None, "--json"),
+) -> None:
+    """ESA score of a submission CSV against labels, or pose-by-pose agreement with another submission."""
+    from murso_edge.metrics.submission import compare_submissions, score_submission
+
+    if (labels is None) == (reference is None):
+        raise UserError("give exactly one of --labels or --reference")
+    res = score_submission(submission, labels) if labels else compare_submissions(submission, reference)
+    for k, v in res.items():
+        if not isinstance(v, (list, dict)):
+            console.print(f"{k}: {v}")
+    if json_out:
+        write_json_atomic(json_out, res)
 
 
 def main() -> None:

@@ -30,7 +30,7 @@ from murso_edge.config import load_config
 from murso_edge.data.sources import open_dataset
 from murso_edge.errors import UserError
 from murso_edge.evaluate import evaluate_predictor, torch_predictor
-from murso_edge.export.onnx_graph import export_onnx, get_meta, save_onnx_atomic, set_meta
+from murso_edge.export.onnx_graph import export_onnx, get_meta, prune_unused, save_onnx_atomic, set_meta
 from murso_edge.model.checkpoint import load_checkpoint
 from murso_edge.model.ursonet import count_parameters
 from murso_edge.runtime.ort import OrtPosePredictor, make_session
@@ -139,15 +139,15 @@ def _run_in(stage: Path, recipe: QuantizeRecipe, model, meta, eval_data, cal_dat
         )
 
     fp32_path, int8_path = stage / "model_fp32.onnx", stage / "model_int8.onnx"
-    save_onnx_atomic(export_onnx(folded, meta, q.opset), fp32_path)
+    save_onnx_atomic(prune_unused(export_onnx(folded, meta, q.opset)), fp32_path)
     prep_path = stage / ".prepared_fp32.onnx"
-    save_onnx_atomic(export_onnx(prepared, meta, q.opset), prep_path)
+    save_onnx_atomic(prune_unused(export_onnx(prepared, meta, q.opset)), prep_path)
 
     bar = tqdm(total=len(cal_data), desc="calibrate", unit="img", leave=False)
     keep = quantize_int8(prep_path, int8_path, PoseCalibrationReader(cal_data, pre, q.calibration.batch_size, bar), q)
     bar.close()
     prep_path.unlink()
-    int8_proto = onnx.load(str(int8_path))
+    int8_proto = prune_unused(onnx.load(str(int8_path)))
     if get_meta(int8_proto) is None:
         set_meta(int8_proto, meta)
     save_onnx_atomic(int8_proto, int8_path)

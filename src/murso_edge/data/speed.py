@@ -159,20 +159,25 @@ def write_submission(path: Path | str, names: list[str], q: np.ndarray, t: np.nd
     os.replace(tmp, path)
 
 
-def write_speed_folder(out: Path | str, samples, split: str = "train", quality: int = 95) -> Path:
-    """Write samples as a SPEED-format folder (``<split>.json`` + ``images/<split>/``), readable by SpeedDataset."""
+def write_speed_folder(out: Path | str, samples, split: str = "train", quality: int = 95, ext: str = "jpg") -> Path:
+    """Write samples as a SPEED-format folder (``<split>.json`` + ``images/<split>/``), readable by SpeedDataset.
+
+    ``ext="png"`` stores pixels losslessly, so a folder run through the board runtime sees exactly the images
+    that the in-memory evaluation saw.
+    """
     out = Path(out)
     img_dir = out / "images" / split
     img_dir.mkdir(parents=True, exist_ok=True)
+    params = [cv2.IMWRITE_JPEG_QUALITY, quality] if ext == "jpg" else []
     labels = []
     for s in samples:
-        ok, buf = cv2.imencode(".jpg", s.image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        name = str(Path(s.name).with_suffix(f".{ext}"))
+        ok, buf = cv2.imencode(f".{ext}", s.image, params)
         if not ok:
-            raise RuntimeError(f"could not encode {s.name}")
-        (img_dir / s.name).write_bytes(buf.tobytes())
-        labels.append(
-            {"filename": s.name, "q_vbs2tango": [float(v) for v in s.q], "r_Vo2To_vbs_true": [float(v) for v in s.t]}
-        )
+            raise RuntimeError(f"could not encode {name}")
+        (img_dir / name).write_bytes(buf.tobytes())
+        labels.append({"filename": name, "q_vbs2tango": [float(v) for v in s.q],
+                       "r_Vo2To_vbs_true": [float(v) for v in s.t]})
     tmp = out / f".{split}.json.tmp"
     tmp.write_text(json.dumps(labels, indent=1))
     os.replace(tmp, out / f"{split}.json")

@@ -78,3 +78,20 @@ def save_onnx_atomic(proto: onnx.ModelProto, path: Path | str) -> None:
     with os.fdopen(fd, "wb") as f:
         f.write(proto.SerializeToString(deterministic=True))
     os.replace(tmp, path)
+
+
+def prune_unused(proto: onnx.ModelProto) -> onnx.ModelProto:
+    """Drop nodes whose outputs nobody reads and initializers no node uses (the torch exporter and the quantizer
+    leave Clip bounds behind once activations are fused), in place; returns ``proto``."""
+    g = proto.graph
+    while True:
+        used = {i for n in g.node for i in n.input} | {o.name for o in g.output}
+        dead = [n for n in g.node if not any(o in used for o in n.output)]
+        if not dead:
+            break
+        for n in dead:
+            g.node.remove(n)
+    used = {i for n in g.node for i in n.input}
+    for init in [i for i in g.initializer if i.name not in used]:
+        g.initializer.remove(init)
+    return proto

@@ -15,6 +15,9 @@ from murso_edge.model.orientation import OrientationBins
 from murso_edge.model.ursonet import decode_orientation, decode_position
 
 
+ort.set_default_logger_severity(3)
+
+
 def make_session(path: Path | str, threads: int | None = None) -> ort.InferenceSession:
     opts = ort.SessionOptions()
     if threads:

@@ -1,0 +1,110 @@
+"""``murso-edge export``: the folder a user copies to the board.
+
+Contents: ``model.onnx`` (the int8 QDQ artifact with pose decoding appended, so the graph maps an image to
+``position`` and ``quaternion``), ``preprocess.json``, ``decoding.json`` (the bins' quaternions, for runtimes that
+would rather decode themselves), ``run.py`` (the torch-free board runtime) and ``manifest.json`` (sha256 of every
+file, the model card's metrics, the target profile, tool and library versions). Written to a staging folder and
+renamed into place.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+
+from murso_edge.compress.pipeline import sha256_file, versions
+from murso_edge.compress.recipe import QuantizeRecipe
+from murso_edge.errors import UserError
+from murso_edge.export.decode_graph import SQUARINGS, append_decoding
+from murso_edge.export.onnx_graph import get_meta, save_onnx_atomic, set_meta
+from murso_edge.model.orientation import OrientationBins
+from murso_edge.runtime import board
+
+BUNDLE_FORMAT = "murso-edge-bundle"
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def export_bundle(recipe: QuantizeRecipe, out: Path, target: str | None = None) -> dict[str, Any]:
+    qdir = Path(recipe.output)
+    report_path = qdir / "report.json"
+    if not report_path.is_file():
+        raise UserError(f"{report_path}: no quantize report; run 'murso-edge quantize --recipe ...' first")
+    report = json.loads(report_path.read_text())
+    int8 = qdir / "model_int8.onnx"
+    if not int8.is_file() or sha256_file(int8) != report["files"]["model_int8.onnx"]["sha256"]:
+        raise UserError(f"{int8}: missing or not the artifact the report describes (re-run quantize)")
+    proto = onnx.load(str(int8))
+    meta = get_meta(proto)
+    if meta is None:
+        raise UserError(f"{int8}: no murso_edge metadata")
+    profile = None
+    if target:
+        from murso_edge.budget.targets import load_target
+
+        profile = load_target(target).model_dump()
+
+    decoded = append_decoding(proto, meta.model.bins, meta.model.position_encoding)
+    set_meta(decoded, meta)
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    shutil.rmtree(stage, ignore_errors=True)
+    stage.mkdir()
+    try:
+        save_onnx_atomic(decoded, stage / "model.onnx")
+        pre = meta.preprocessing
+        _write_json(stage / "preprocess.json", {
+            "input_name": "image", "layout": "NCHW", "dtype": "float32", "batch": "dynamic",
+            "input_width": pre.input_width, "input_height": pre.input_height,
+            "grayscale_to_rgb": pre.grayscale_to_rgb, "scale": 1.0 / 255.0,
+            "mean": list(pre.mean), "std": list(pre.std),
+            "resize": "cv2.INTER_AREA when shrinking, cv2.INTER_LINEAR when enlarging",
+            "camera_note": "the network was trained on the SPEED camera (fx = fy = 3003.41 px at 1920x1200); "
+                           "feed full frames, resized as a whole",
+        })
+        dec: dict[str, Any] = {"in_graph": True, "position_encoding": meta.model.position_encoding,
+                               "bins": meta.model.bins, "power_iteration_squarings": SQUARINGS,
+                               "quaternion_convention": "scalar-first Hamilton, q_vbs2tango (SPEED)"}
+        if meta.model.bins is not None:
+            ob = OrientationBins(meta.model.bins)
+            dec["bin_quaternions"] = np.round(ob.quaternions, 9).tolist()
+            dec["redundant_bins"] = np.flatnonzero(ob.redundant).tolist()
+        _write_json(stage / "decoding.json", dec)
+        shutil.copyfile(board.__file__, stage / "run.py")
+        files = {p.name: {"bytes": p.stat().st_size, "sha256": sha256_file(p)} for p in sorted(stage.iterdir())}
+        manifest = {
+            "format": BUNDLE_FORMAT, "format_version": 1, "model": "model.onnx", "runtime": "run.py",
+            "inputs": {"image": ["batch", 3, pre.input_height, pre.input_width]},
+            "outputs": {"position": ["batch", 3], "quaternion": ["batch", 4]},
+            "files": files,
+            "model_card": {
+                "source_model": report["model"], "evaluated_on": report["data"],
+                "float": {k: report["float"][k] for k in ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images")},
+                "int8": {k: report["int8"][k] for k in ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images")},
+                "degradation": report["degradation"], "training": meta.training.get("data", ""),
+            },
+            "quantize_report_sha256": sha256_file(report_path),
+            "target": profile,
+            "requirements": ["numpy", "onnxruntime", "opencv-python-headless"],
+            "versions": versions(),
+        }
+        _write_json(stage / "manifest.json", manifest)
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        if out.exists():
+            out.rename(old)
+        stage.rename(out)
+        shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    return manifest
