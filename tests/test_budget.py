@@ -3,9 +3,7 @@
 import json
 
 import numpy as np
-import onnx
 import pytest
-import torch
 from onnx import TensorProto, helper, numpy_helper
 from typer.testing import CliRunner
 

@@ -187,7 +187,7 @@ def gate_junit(g: dict[str, Any]) -> str:
     fails = sum(c["status"] == "fail" for c in g["checks"])
     skipped = sum(c["status"] == "skipped" for c in g["checks"])
     out = [
-        f'<?xml version="1.0" encoding="UTF-8"?>',
+        '<?xml version="1.0" encoding="UTF-8"?>',
         f'<testsuite name="murso-edge-gate.{escape(g["target"])}" tests="{len(g["checks"])}" failures="{fails}" '
         f'skipped="{skipped}" errors="0">',
     ]

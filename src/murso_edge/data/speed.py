@@ -176,8 +176,9 @@ def write_speed_folder(out: Path | str, samples, split: str = "train", quality: 
         if not ok:
             raise RuntimeError(f"could not encode {name}")
         (img_dir / name).write_bytes(buf.tobytes())
-        labels.append({"filename": name, "q_vbs2tango": [float(v) for v in s.q],
-                       "r_Vo2To_vbs_true": [float(v) for v in s.t]})
+        labels.append(
+            {"filename": name, "q_vbs2tango": [float(v) for v in s.q], "r_Vo2To_vbs_true": [float(v) for v in s.t]}
+        )
     tmp = out / f".{split}.json.tmp"
     tmp.write_text(json.dumps(labels, indent=1))
     os.replace(tmp, out / f"{split}.json")

@@ -63,18 +63,31 @@ def export_bundle(recipe: QuantizeRecipe, out: Path, target: str | None = None) 
     try:
         save_onnx_atomic(decoded, stage / "model.onnx")
         pre = meta.preprocessing
-        _write_json(stage / "preprocess.json", {
-            "input_name": "image", "layout": "NCHW", "dtype": "float32", "batch": "dynamic",
-            "input_width": pre.input_width, "input_height": pre.input_height,
-            "grayscale_to_rgb": pre.grayscale_to_rgb, "scale": 1.0 / 255.0,
-            "mean": list(pre.mean), "std": list(pre.std),
-            "resize": "cv2.INTER_AREA when shrinking, cv2.INTER_LINEAR when enlarging",
-            "camera_note": "the network was trained on the SPEED camera (fx = fy = 3003.41 px at 1920x1200); "
-                           "feed full frames, resized as a whole",
-        })
-        dec: dict[str, Any] = {"in_graph": True, "position_encoding": meta.model.position_encoding,
-                               "bins": meta.model.bins, "power_iteration_squarings": SQUARINGS,
-                               "quaternion_convention": "scalar-first Hamilton, q_vbs2tango (SPEED)"}
+        _write_json(
+            stage / "preprocess.json",
+            {
+                "input_name": "image",
+                "layout": "NCHW",
+                "dtype": "float32",
+                "batch": "dynamic",
+                "input_width": pre.input_width,
+                "input_height": pre.input_height,
+                "grayscale_to_rgb": pre.grayscale_to_rgb,
+                "scale": 1.0 / 255.0,
+                "mean": list(pre.mean),
+                "std": list(pre.std),
+                "resize": "cv2.INTER_AREA when shrinking, cv2.INTER_LINEAR when enlarging",
+                "camera_note": "the network was trained on the SPEED camera (fx = fy = 3003.41 px at 1920x1200); "
+                "feed full frames, resized as a whole",
+            },
+        )
+        dec: dict[str, Any] = {
+            "in_graph": True,
+            "position_encoding": meta.model.position_encoding,
+            "bins": meta.model.bins,
+            "power_iteration_squarings": SQUARINGS,
+            "quaternion_convention": "scalar-first Hamilton, q_vbs2tango (SPEED)",
+        }
         if meta.model.bins is not None:
             ob = OrientationBins(meta.model.bins)
             dec["bin_quaternions"] = np.round(ob.quaternions, 9).tolist()
@@ -83,15 +96,20 @@ def export_bundle(recipe: QuantizeRecipe, out: Path, target: str | None = None) 
         shutil.copyfile(board.__file__, stage / "run.py")
         files = {p.name: {"bytes": p.stat().st_size, "sha256": sha256_file(p)} for p in sorted(stage.iterdir())}
         manifest = {
-            "format": BUNDLE_FORMAT, "format_version": 1, "model": "model.onnx", "runtime": "run.py",
+            "format": BUNDLE_FORMAT,
+            "format_version": 1,
+            "model": "model.onnx",
+            "runtime": "run.py",
             "inputs": {"image": ["batch", 3, pre.input_height, pre.input_width]},
             "outputs": {"position": ["batch", 3], "quaternion": ["batch", 4]},
             "files": files,
             "model_card": {
-                "source_model": report["model"], "evaluated_on": report["data"],
+                "source_model": report["model"],
+                "evaluated_on": report["data"],
                 "float": {k: report["float"][k] for k in ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images")},
                 "int8": {k: report["int8"][k] for k in ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images")},
-                "degradation": report["degradation"], "training": meta.training.get("data", ""),
+                "degradation": report["degradation"],
+                "training": meta.training.get("data", ""),
             },
             "quantize_report_sha256": sha256_file(report_path),
             "target": profile,

@@ -41,15 +41,19 @@ def append_decoding(proto: onnx.ModelProto, bins: int | None, position_encoding:
         ob = OrientationBins(bins)
         h = ob.quaternions.astype(np.float64)
         outer = (h[:, :, None] * h[:, None, :]).reshape(-1, 16).astype(np.float32)
-        inits += [_const("dec_outer", outer), _const("dec_shape_b44", np.array([-1, 4, 4], np.int64)),
-                  _const("dec_probe", PROBE_VECTORS.T.copy())]
+        inits += [
+            _const("dec_outer", outer),
+            _const("dec_shape_b44", np.array([-1, 4, 4], np.int64)),
+            _const("dec_probe", PROBE_VECTORS.T.copy()),
+        ]
         w = node("Softmax", ["ori"], ["dec_w"], axis=1)
         mat = node("Reshape", [node("MatMul", [w, "dec_outer"], ["dec_m16"]), "dec_shape_b44"], ["dec_m0"])
         cur = mat
         for k in range(SQUARINGS):
             sq = node("MatMul", [cur, cur], [f"dec_sq{k}"])
-            tr = node("ReduceSum", [node("Mul", [sq, "dec_eye"], [f"dec_diag{k}"]), "dec_axes12"], [f"dec_tr{k}"],
-                      keepdims=1)
+            tr = node(
+                "ReduceSum", [node("Mul", [sq, "dec_eye"], [f"dec_diag{k}"]), "dec_axes12"], [f"dec_tr{k}"], keepdims=1
+            )
             cur = node("Div", [sq, tr], [f"dec_m{k + 1}"])
         inits += [_const("dec_eye", np.eye(4, dtype=np.float32)[None]), _const("dec_axes12", np.array([1, 2]))]
         v = node("MatMul", [cur, "dec_probe"], ["dec_v2"])  # (B, 4, 2): two candidate vectors
@@ -61,8 +65,11 @@ def append_decoding(proto: onnx.ModelProto, bins: int | None, position_encoding:
         inits += [_const("dec_idx0_s", np.array(0)), _const("dec_idx1_s", np.array(1))]
         best = node("Where", [node("GreaterOrEqual", [n0, n1], ["dec_ge"]), v0, v1], ["dec_vbest"])  # (B, 4)
         q = node("LpNormalization", [best], ["dec_q_raw"], axis=1, p=2)
-    inits += [_const("dec_zero", np.array(0.0, np.float32)), _const("dec_col0", np.array([0])),
-              _const("dec_col1", np.array([1]))]
+    inits += [
+        _const("dec_zero", np.array(0.0, np.float32)),
+        _const("dec_col0", np.array([0])),
+        _const("dec_col1", np.array([1])),
+    ]
     qw = node("Slice", [q, "dec_col0", "dec_col1", "dec_col1"], ["dec_qw"])  # q[:, 0:1]
     neg = node("Less", [qw, "dec_zero"], ["dec_neg"])
     node("Where", [neg, node("Neg", [q], ["dec_qneg"]), q], ["quaternion"])
@@ -71,8 +78,12 @@ def append_decoding(proto: onnx.ModelProto, bins: int | None, position_encoding:
     if position_encoding == "xyz":
         node("Identity", ["pos"], ["position"])
     else:
-        inits += [_const("dec_c2", np.array([2])), _const("dec_c3", np.array([3])),
-                  _const("dec_zmin", np.array(-5.0, np.float32)), _const("dec_zmax", np.array(6.0, np.float32))]
+        inits += [
+            _const("dec_c2", np.array([2])),
+            _const("dec_c3", np.array([3])),
+            _const("dec_zmin", np.array(-5.0, np.float32)),
+            _const("dec_zmax", np.array(6.0, np.float32)),
+        ]
         uv = node("Slice", ["pos", "dec_col0", "dec_c2", "dec_col1"], ["dec_uv"])
         c = node("Slice", ["pos", "dec_c2", "dec_c3", "dec_col1"], ["dec_c"])
         z = node("Exp", [node("Clip", [c, "dec_zmin", "dec_zmax"], ["dec_cclip"])], ["dec_z"])
@@ -81,9 +92,11 @@ def append_decoding(proto: onnx.ModelProto, bins: int | None, position_encoding:
     g.node.extend(nodes)
     g.initializer.extend(inits)
     del g.output[:]
-    g.output.extend([
-        helper.make_tensor_value_info("position", TensorProto.FLOAT, ["batch", 3]),
-        helper.make_tensor_value_info("quaternion", TensorProto.FLOAT, ["batch", 4]),
-    ])
+    g.output.extend(
+        [
+            helper.make_tensor_value_info("position", TensorProto.FLOAT, ["batch", 3]),
+            helper.make_tensor_value_info("quaternion", TensorProto.FLOAT, ["batch", 4]),
+        ]
+    )
     onnx.checker.check_model(m)
     return m

@@ -50,8 +50,12 @@ def score_submission(path: Path, labels: Path) -> dict[str, Any]:
         qk = "q_vbs2tango" if "q_vbs2tango" in e else "q_vbs2tango_true"
         lab[e["filename"]] = (np.array(e[qk], float), np.array(e["r_Vo2To_vbs_true"], float))
     names = _paired(sub, lab, labels)
-    res = esa_score(np.stack([lab[n][0] for n in names]), np.stack([lab[n][1] for n in names]),
-                    np.stack([sub[n][0] for n in names]), np.stack([sub[n][1] for n in names]))
+    res = esa_score(
+        np.stack([lab[n][0] for n in names]),
+        np.stack([lab[n][1] for n in names]),
+        np.stack([sub[n][0] for n in names]),
+        np.stack([sub[n][1] for n in names]),
+    )
     return summary(res)
 
 

@@ -108,8 +108,9 @@ def run(bundle: Path, images: Path, out: Path, timing: Path | None = None, threa
     if threads:
         opts.intra_op_num_threads = threads
     opts.log_severity_level = 3
-    sess = ort.InferenceSession(str(bundle / manifest.get("model", "model.onnx")), opts,
-                                providers=["CPUExecutionProvider"])
+    sess = ort.InferenceSession(
+        str(bundle / manifest.get("model", "model.onnx")), opts, providers=["CPUExecutionProvider"]
+    )
     in_name = sess.get_inputs()[0].name
     rows, times = [], []
     for p in list_images(images):
@@ -129,8 +130,10 @@ def run(bundle: Path, images: Path, out: Path, timing: Path | None = None, threa
     if timing is not None:
         _atomic_csv(timing, [["filename", "ms"], *times])
     ms = np.array([float(t[1]) for t in times])
-    print(f"{len(rows)} images -> {out}; per image (preprocess + inference): median {np.median(ms):.2f} ms, "
-          f"mean {ms.mean():.2f} ms")
+    print(
+        f"{len(rows)} images -> {out}; per image (preprocess + inference): median {np.median(ms):.2f} ms, "
+        f"mean {ms.mean():.2f} ms"
+    )
     return 0
 
 

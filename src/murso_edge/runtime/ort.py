@@ -14,7 +14,6 @@ from murso_edge.export.onnx_graph import get_meta
 from murso_edge.model.orientation import OrientationBins
 from murso_edge.model.ursonet import decode_orientation, decode_position
 
-
 ort.set_default_logger_severity(3)
 
 

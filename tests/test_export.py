@@ -1,0 +1,202 @@
+"""Deploy bundle: in-graph decoding equals the toolkit's decoding, the board runtime reproduces the report's int8
+ESA from image files without torch, and a tampered bundle is refused."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+import yaml
+from onnx import TensorProto, helper
+from typer.testing import CliRunner
+
+from murso_edge.cli.main import app
+from murso_edge.export.decode_graph import append_decoding
+from murso_edge.model.orientation import OrientationBins, decode_regression, decode_soft
+from murso_edge.model.ursonet import decode_position
+
+runner = CliRunner()
+
+
+def _heads_graph(k):
+    """A graph whose outputs 'pos' and 'ori' are its inputs: decoding alone."""
+    g = helper.make_graph(
+        [helper.make_node("Identity", ["pos_in"], ["pos"]), helper.make_node("Identity", ["ori_in"], ["ori"])],
+        "heads",
+        [
+            helper.make_tensor_value_info("pos_in", TensorProto.FLOAT, ["b", 3]),
+            helper.make_tensor_value_info("ori_in", TensorProto.FLOAT, ["b", k]),
+        ],
+        [
+            helper.make_tensor_value_info("pos", TensorProto.FLOAT, ["b", 3]),
+            helper.make_tensor_value_info("ori", TensorProto.FLOAT, ["b", k]),
+        ],
+    )
+    return helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+
+
+@pytest.mark.parametrize(("bins", "enc"), [(8, "uv_logz"), (4, "xyz"), (None, "uv_logz")])
+def test_in_graph_decoding_matches_toolkit(bins, enc):
+    k = 4 if bins is None else bins**3
+    rng = np.random.default_rng(0)
+    ori = (rng.normal(size=(64, k)) * (1.0 if bins is None else 4.0)).astype(np.float32)
+    pos = np.c_[rng.normal(size=(64, 2)) * 0.1, rng.uniform(1.0, 3.0, 64)].astype(np.float32)
+    m = append_decoding(_heads_graph(k), bins, enc)
+    sess = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+    t, q = sess.run(["position", "quaternion"], {"pos_in": pos, "ori_in": ori})
+    ref_q = (
+        decode_regression(torch.from_numpy(ori))
+        if bins is None
+        else decode_soft(torch.from_numpy(ori), OrientationBins(bins))
+    ).numpy()
+    ref_t = decode_position(torch.from_numpy(pos), enc).numpy()
+    assert np.allclose(t, ref_t, rtol=1e-5, atol=1e-5)
+    sign = np.sign((q * ref_q).sum(1, keepdims=True))
+    assert np.abs(q * sign - ref_q).max() < 2e-4
+    assert (q[:, 0] >= 0).all()
+
+
+def test_in_graph_decoding_of_two_bins_average():
+    """Equal logits on two bins 'h_a, h_b' decode to their Markley average (computed with numpy's eigh here)."""
+    ob = OrientationBins(8)
+    a, b = 300, 301
+    ori = np.full((1, 512), -30.0, np.float32)
+    ori[0, [a, b]] = 0.0
+    m = append_decoding(_heads_graph(512), 8, "xyz")
+    sess = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+    _, q = sess.run(None, {"pos_in": np.zeros((1, 3), np.float32), "ori_in": ori})
+    h = ob.quaternions[[a, b]]
+    mat = 0.5 * (np.outer(h[0], h[0]) + np.outer(h[1], h[1]))
+    ref = np.linalg.eigh(mat)[1][:, -1]
+    assert abs(abs(float(q[0] @ ref)) - 1.0) < 1e-5
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory, tiny_checkpoint):
+    d = tmp_path_factory.mktemp("bundle")
+    cal = d / "cal.yaml"
+    cal.write_text(yaml.safe_dump({"kind": "synthetic", "split": "calib", "n": 8}))
+    rec = d / "r.yaml"
+    rec.write_text(
+        yaml.safe_dump(
+            {
+                "model": {"path": str(tiny_checkpoint)},
+                "eval": {"n": 12},
+                "calibration": str(cal),
+                "output": str(d / "int8"),
+            }
+        )
+    )
+    assert runner.invoke(app, ["quantize", "--recipe", str(rec)]).exit_code == 0
+    r = runner.invoke(app, ["export", "--recipe", str(rec), "--out", str(d / "bundle"), "--target", "zu3eg"])
+    assert r.exit_code == 0, r.output
+    # the quantize report's evaluation images (synthetic test split, seed 3), written losslessly to disk
+    r = runner.invoke(
+        app,
+        [
+            "synth",
+            "--out",
+            str(d / "test"),
+            "--n",
+            "12",
+            "--seed",
+            "3",
+            "--size",
+            "64x40",
+            "--scene-from",
+            str(tiny_checkpoint),
+            "--ext",
+            "png",
+            "--split",
+            "test",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    return d
+
+
+def _run_board(bundle_dir, images, out, block_torch=True):
+    code = (
+        "import sys, runpy; sys.modules['torch'] = None; sys.argv = sys.argv[1:]; "
+        "runpy.run_path(sys.argv[0], run_name='__main__')"
+    )
+    cmd = [
+        sys.executable,
+        "-c",
+        code,
+        str(bundle_dir / "run.py"),
+        "--bundle",
+        str(bundle_dir),
+        "--images",
+        str(images),
+        "--out",
+        str(out),
+        "--timing",
+        str(out.with_suffix(".timing.csv")),
+    ]
+    return subprocess.run(cmd if block_torch else cmd[3:], capture_output=True, text=True)
+
+
+def test_bundle_contents_and_manifest(bundle):
+    files = sorted(p.name for p in (bundle / "bundle").iterdir())
+    assert files == ["decoding.json", "manifest.json", "model.onnx", "preprocess.json", "run.py"]
+    man = json.loads((bundle / "bundle" / "manifest.json").read_text())
+    assert set(man["files"]) == {"decoding.json", "model.onnx", "preprocess.json", "run.py"}
+    assert man["target"]["name"] == "zu3eg" and "onnxruntime" in man["versions"]
+    assert man["model_card"]["int8"]["n_images"] == 12
+    m = onnx.load(str(bundle / "bundle" / "model.onnx"))
+    assert [o.name for o in m.graph.output] == ["position", "quaternion"]
+    dec = json.loads((bundle / "bundle" / "decoding.json").read_text())
+    assert len(dec["bin_quaternions"]) == 64 and len(dec["redundant_bins"]) > 0
+
+
+def test_board_runtime_reproduces_report_esa_without_torch(bundle):
+    out = bundle / "sub.csv"
+    p = _run_board(bundle / "bundle", bundle / "test" / "images" / "test", out)
+    assert p.returncode == 0, p.stderr
+    assert len(out.read_text().splitlines()) == 12
+    assert len(out.with_suffix(".timing.csv").read_text().splitlines()) == 13
+    r = runner.invoke(
+        app,
+        [
+            "score",
+            "--submission",
+            str(out),
+            "--labels",
+            str(bundle / "test" / "test.json"),
+            "--json",
+            str(bundle / "s.json"),
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    got = json.loads((bundle / "s.json").read_text())
+    want = json.loads((bundle / "int8" / "report.json").read_text())["int8"]
+    assert got["n_images"] == 12
+    assert got["esa"] == pytest.approx(want["esa"], abs=2e-5)
+    assert got["e_t_m"] == pytest.approx(want["e_t_m"], abs=1e-5)
+
+
+def test_tampered_bundle_refused(bundle, tmp_path):
+    import shutil
+
+    t = tmp_path / "tampered"
+    shutil.copytree(bundle / "bundle", t)
+    data = bytearray((t / "model.onnx").read_bytes())
+    data[len(data) // 2] ^= 0x01
+    (t / "model.onnx").write_bytes(bytes(data))
+    p = _run_board(t, bundle / "test" / "images" / "test", tmp_path / "x.csv")
+    assert p.returncode == 2
+    assert p.stderr.strip().count("\n") == 0 and "sha256 does not match" in p.stderr
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_export_without_quantize_output_fails(tmp_path):
+    rec = tmp_path / "r.yaml"
+    rec.write_text(yaml.safe_dump({"output": str(tmp_path / "nothing")}))
+    r = runner.invoke(app, ["export", "--recipe", str(rec), "--out", str(tmp_path / "b")])
+    assert r.exit_code == 2 and "run 'murso-edge quantize" in r.output
+    assert not (tmp_path / "b").exists()
