@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 BIN := $(VENV)/bin
 
-.PHONY: demo test lint gate-ci bench clean
+.PHONY: demo test lint gate-ci bench sweep clean
 
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
@@ -16,12 +16,22 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed
 	$(PY) -m pytest
+	$(MAKE) gate-ci
+
+# The budget gate on the shipped reference model's int8 artifact, for one Cortex-A9 and one Cortex-A53 target.
+gate-ci: $(VENV)/.installed
+	$(BIN)/murso-edge quantize --recipe recipes/int8.yaml --set output=out/ci-int8
+	$(BIN)/murso-edge gate --report out/ci-int8/report.json --target zu3eg
+	$(BIN)/murso-edge gate --report out/ci-int8/report.json --target zynq-7020
 
 lint: $(VENV)/.installed
 	$(BIN)/ruff check src tests benchmarks
 
 bench: $(VENV)/.installed
-	$(PY) benchmarks/ort_latency.py --model out/int8
+	$(PY) benchmarks/ort_latency.py --model out/int8 --checkpoint models/reference-8bins.pt
+
+sweep: $(VENV)/.installed
+	$(PY) benchmarks/ptq_sweep.py --recipe recipes/int8.yaml
 
 clean:
 	rm -rf out .pytest_cache

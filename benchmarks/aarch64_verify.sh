@@ -42,6 +42,17 @@ if [ ! -e "$ROOT/usr/bin/python3" ]; then
     dpkg-deb -x "$deb" "$ROOT"
   done
 fi
+# qemu-user 7.2 passes the host's x86 /proc/cpuinfo through to the guest; onnxruntime's bundled cpuinfo library
+# then dereferences a NULL table while the extension loads (SIGSEGV at import). qemu -L looks paths up in the
+# sysroot first, so an arm64 cpuinfo there (here: 4x Cortex-A53, part 0xd03, as on a Zynq UltraScale+) fixes it.
+mkdir -p "$ROOT/proc"
+: > "$ROOT/proc/cpuinfo"
+for i in 0 1 2 3; do
+  printf 'processor\t: %s\nBogoMIPS\t: 100.00\nFeatures\t: fp asimd evtstrm aes pmull sha1 sha2 crc32 cpuid\n' "$i" \
+    >> "$ROOT/proc/cpuinfo"
+  printf 'CPU implementer\t: 0x41\nCPU architecture: 8\nCPU variant\t: 0x0\nCPU part\t: 0xd03\nCPU revision\t: 4\n\n' \
+    >> "$ROOT/proc/cpuinfo"
+done
 PYVER=$(basename "$(ls "$ROOT"/usr/bin/python3.[0-9]* | grep -E 'python3\.[0-9]+$' | head -1)" | sed 's/python//')
 echo "arm64 userland: Debian $SUITE, python $PYVER"
 

@@ -157,10 +157,8 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
         if n.op_type == "MatMul" and const_of(n.input[1]) is None:
             continue
         counts = [param_cost(i) for i in inputs if i]
-        if n.op_type == "BatchNormalization":  # scale and B are parameters; mean/var are stored state
-            params = sum(c[0] for c in counts[:2])
-        else:
-            params = sum(c[0] for c in counts)
+        # BatchNormalization: scale and B are parameters; mean and var are stored state
+        params = sum(c[0] for c in (counts[:2] if n.op_type == "BatchNormalization" else counts))
         nbytes = sum(c[1] for c in counts)
         out_shape = shapes.get(n.output[0], ())
         macs = _macs(n, out_shape, const_of(n.input[1]))
@@ -228,8 +226,9 @@ def _peak_memory(compute, resolve, params: set[str], size, outputs: list[str], g
 
 
 def estimate_int8(rep: GraphReport) -> tuple[int, int]:
-    """(parameter bytes, peak activation bytes) that a float graph would take once quantized like murso-edge's QDQ
-    artifacts (int8 weights, int32 biases, per-channel scales and zero points) with 1-byte activations. For planning (e.g. which variants fit L2) without calibrating each one."""
+    """(parameter bytes, peak activation bytes) that a float graph would take once quantized like murso-edge's
+    QDQ artifacts (int8 weights, int32 biases, per-channel scales and zero points) with 1-byte activations.
+    For planning (which variants fit L2) without calibrating each one."""
     total = 0
     for layer in rep.layers:
         if layer.op == "BatchNormalization":

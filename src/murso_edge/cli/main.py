@@ -441,6 +441,22 @@ def score(
         write_json_atomic(json_out, res)
 
 
+@app.command()
+@user_errors
+def release(
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="Training checkpoint (model.pt or last.pt)."),
+    out: Path = typer.Option(..., "--out", help="Model file to write (weights + metadata)."),
+    n: int = typer.Option(500, "--n", help="Held-out synthetic test images to measure the card on."),
+    curve: Path | None = typer.Option(None, "--curve", help="Write the learning-curve PNG here."),
+) -> None:
+    """Ship a trained checkpoint: weights-only model file, a measured model card (<out>.card.json), a curve."""
+    from murso_edge.train.release import release as do_release
+
+    card = do_release(checkpoint, out, n, curve)
+    _print_eval(card["test"], f"{out.name} on {card['test']['split']}")
+    console.print(f"wrote {out} and {out.with_suffix('.card.json')}")
+
+
 def main() -> None:
     app()
 

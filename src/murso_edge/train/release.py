@@ -1,0 +1,92 @@
+"""Release a trained checkpoint as a shippable model: weights + metadata only, a measured model card, a curve.
+
+The card's figures are measured here, on the held-out synthetic test split (seed 3, never used in training or
+validation), by the same evaluator as ``murso-edge evaluate`` — so ``evaluate`` reproduces them.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from murso_edge.data.sources import open_dataset
+from murso_edge.data.synthetic import SPLIT_SEEDS
+from murso_edge.errors import UserError
+from murso_edge.evaluate import evaluate_predictor, torch_predictor
+from murso_edge.metrics import summary
+from murso_edge.model.checkpoint import load_checkpoint, save_checkpoint
+from murso_edge.model.ursonet import count_parameters
+
+
+def training_log(path: Path) -> list[dict[str, Any]]:
+    obj = torch.load(path, map_location="cpu", weights_only=True)
+    return list(obj.get("train_state", {}).get("log", [])) if isinstance(obj, dict) else []
+
+
+def plot_curve(log: list[dict[str, Any]], out: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    seen = [r["images_seen"] / 1000 for r in log]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax[0].plot(seen, [r["val_e_q_deg"] for r in log], "o-", label="mean")
+    ax[0].plot(seen, [r["val_e_q_deg_median"] for r in log], "s--", label="median")
+    ax[0].axhline(20, color="grey", lw=0.8, ls=":")
+    ax[0].set(xlabel="training images seen (thousands)", ylabel="validation e_q (deg)", title="orientation")
+    ax[0].legend()
+    ax[1].plot(seen, [r["val_esa"] for r in log], "o-", color="C2")
+    ax[1].set(xlabel="training images seen (thousands)", ylabel="validation ESA score", title="ESA (lower is better)")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def release(src: Path, out: Path, n_test: int = 500, curve: Path | None = None) -> dict[str, Any]:
+    model, meta = load_checkpoint(src)
+    log = training_log(src)
+    if not meta.training:
+        raise UserError(f"{src}: checkpoint has no training metadata; release expects a murso-edge training run")
+    save_checkpoint(model, meta, out)
+    test = open_dataset("synthetic", "test", meta, n_test)
+    res, _ = evaluate_predictor(torch_predictor(model), test, meta.preprocessing, 64, progress="evaluate test")
+    rec = meta.training.get("recipe", {})
+    card = {
+        "model": str(out),
+        "variant": {
+            "bins": meta.model.bins,
+            "width_mult": meta.model.width_mult,
+            "position_encoding": meta.model.position_encoding,
+            "parameters": count_parameters(model),
+        },
+        "input_size": [meta.preprocessing.input_width, meta.preprocessing.input_height],
+        "training": {
+            "data": "synthetic Tango renderer (murso_edge.data.synthetic), rendered on the fly, seed "
+            f"{rec.get('data', {}).get('train_seed', SPLIT_SEEDS['train'])}",
+            "scene": rec.get("data", {}).get("scene", {}),
+            "optimizer": rec.get("optim", {}),
+            "batch_size": rec.get("batch_size"),
+            "planned_images": rec.get("total_images"),
+            "images_seen": meta.training.get("images_seen"),
+            "epochs_of_10200": meta.training.get("epochs"),
+            "wall_time_h": round(meta.training.get("wall_s", 0.0) / 3600, 2),
+            "device": meta.training.get("device"),
+            "threads": meta.training.get("threads"),
+            "complete": meta.training.get("images_seen") == rec.get("total_images"),
+        },
+        "test": {"split": f"synthetic:test (seed {SPLIT_SEEDS['test']})", **summary(res)},
+        "learning_curve": log,
+        "command": f"murso-edge evaluate --model {out} --data synthetic --split test --n {n_test}",
+    }
+    (out.with_suffix(".card.json")).write_text(json.dumps(card, indent=2) + "\n")
+    if curve is not None and log:
+        plot_curve(log, curve, f"{out.stem}: validation (synthetic val split, {len(log)} points)")
+    return card
