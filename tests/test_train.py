@@ -48,3 +48,13 @@ def test_lr_schedules():
         optim={"name": "adamw", "lr": 1.0, "schedule": "cosine", "warmup_images": 100, "min_lr_ratio": 0.0},
     )
     assert lr_at(c, 0) < 0.1 and abs(lr_at(c, 100) - 1.0) < 1e-9 and abs(lr_at(c, 550) - 0.5) < 1e-9
+
+
+def test_resume_from_a_copied_checkpoint(tmp_path):
+    """A resumable checkpoint copied elsewhere (e.g. committed) continues in another output folder."""
+    full = train(_recipe(tmp_path / "a"))
+    part = train(_recipe(tmp_path / "b"), max_images=8)
+    resumed = train(_recipe(tmp_path / "c"), resume_from=part)
+    ma, _ = load_checkpoint(full)
+    mc, _ = load_checkpoint(resumed)
+    assert all(torch.equal(a, c) for a, c in zip(ma.state_dict().values(), mc.state_dict().values()))

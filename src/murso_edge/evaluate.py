@@ -38,7 +38,7 @@ def predict_dataset(
     """Predictions and labels for every sample: ``q_pred``, ``t_pred``, ``q_true``, ``t_true``, ``names``."""
     out: dict[str, list] = {"q_pred": [], "t_pred": [], "q_true": [], "t_true": [], "names": []}
     idx = list(range(len(data)))
-    bar = tqdm(total=len(idx), desc=progress, disable=progress is None, unit="img", leave=False)
+    bar = tqdm(total=len(idx), desc=progress, disable=None if progress else True, unit="img", leave=False)
     for start in range(0, len(idx), batch_size):
         samples = [data[i] for i in idx[start : start + batch_size]]
         x = np.stack([to_input(s.image, pre) for s in samples])

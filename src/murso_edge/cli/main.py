@@ -172,7 +172,7 @@ def synth(
         scene = scene_of(load_checkpoint(scene_from)[1])
     cam = Camera.speed().resized(w, h)
     ds = SyntheticDataset(seed, n, cam, scene)
-    samples = (ds[i] for i in tqdm(range(n), desc="render", unit="img"))
+    samples = (ds[i] for i in tqdm(range(n), desc="render", unit="img", disable=None))
     write_speed_folder(out, samples, split, ext=ext)
     console.print(f"wrote {n} images and {split}.json to {out}")
 
@@ -201,6 +201,7 @@ def train(
     resume: bool = typer.Option(False, "--resume", help="Continue from <out_dir>/last.pt."),
     set_: list[str] = typer.Option([], "--set", help="Override one recipe field: a.b=value (repeatable)."),
     max_images: int | None = typer.Option(None, "--max-images", help="Stop (resumably) after this many images."),
+    resume_from: Path | None = typer.Option(None, "--resume-from", help="Resume from this checkpoint file."),
 ) -> None:
     """Float training (resumable, periodic atomic checkpoints, CSV/JSON log of validation ESA)."""
     from murso_edge.config import load_config
@@ -208,7 +209,7 @@ def train(
     from murso_edge.train.recipe import TrainRecipe
 
     cfg = load_config(TrainRecipe, recipe, set_)
-    path = run_train(cfg, resume=resume, max_images=max_images)
+    path = run_train(cfg, resume=resume, max_images=max_images, resume_from=resume_from)
     console.print(f"checkpoint: {path}")
 
 
@@ -402,6 +403,7 @@ def export(
     recipe: Path = typer.Option(..., "--recipe", help="The quantize recipe whose output to bundle."),
     out: Path = typer.Option(Path("bundle"), "--out", help="Bundle folder to write."),
     target: str | None = typer.Option(None, "--target", help="Record this target profile in the manifest."),
+    precision: str = typer.Option("int8", "--precision", help="int8 (the deploy artifact) or fp32 (its float twin)."),
     set_: list[str] = typer.Option([], "--set", help="Override one recipe field."),
 ) -> None:
     """Write the deploy bundle: int8 model with in-graph decoding, pre-processing spec, runtime, manifest."""
@@ -410,7 +412,7 @@ def export(
     from murso_edge.export.bundle import export_bundle
 
     cfg = load_config(QuantizeRecipe, recipe, set_)
-    man = export_bundle(cfg, out, target)
+    man = export_bundle(cfg, out, target, precision)
     t = Table(title=f"bundle {out}")
     t.add_column("file")
     t.add_column("bytes", justify="right")
@@ -448,11 +450,18 @@ def release(
     out: Path = typer.Option(..., "--out", help="Model file to write (weights + metadata)."),
     n: int = typer.Option(500, "--n", help="Held-out synthetic test images to measure the card on."),
     curve: Path | None = typer.Option(None, "--curve", help="Write the learning-curve PNG here."),
+    card_md: Path | None = typer.Option(None, "--card-md", help="Write the model card as Markdown here."),
 ) -> None:
     """Ship a trained checkpoint: weights-only model file, a measured model card (<out>.card.json), a curve."""
     from murso_edge.train.release import release as do_release
 
     card = do_release(checkpoint, out, n, curve)
+    if card_md is not None:
+        from murso_edge.train.release import card_markdown
+
+        rel = os.path.relpath(curve, card_md.parent) if curve else None
+        card_md.parent.mkdir(parents=True, exist_ok=True)
+        card_md.write_text(card_markdown(card, rel))
     _print_eval(card["test"], f"{out.name} on {card['test']['split']}")
     console.print(f"wrote {out} and {out.with_suffix('.card.json')}")
 

@@ -143,7 +143,7 @@ def _run_in(stage: Path, recipe: QuantizeRecipe, model, meta, eval_data, cal_dat
     prep_path = stage / ".prepared_fp32.onnx"
     save_onnx_atomic(prune_unused(export_onnx(prepared, meta, q.opset)), prep_path)
 
-    bar = tqdm(total=len(cal_data), desc="calibrate", unit="img", leave=False)
+    bar = tqdm(total=len(cal_data), desc="calibrate", unit="img", leave=False, disable=None)
     keep = quantize_int8(prep_path, int8_path, PoseCalibrationReader(cal_data, pre, q.calibration.batch_size, bar), q)
     bar.close()
     prep_path.unlink()

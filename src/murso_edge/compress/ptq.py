@@ -62,6 +62,10 @@ def quantize_int8(fp32_path: Path, out_path: Path, reader, settings: QuantizeSet
         "ActivationSymmetric": settings.activations.symmetric,
         "WeightSymmetric": True,
         "CalibMovingAverage": cal.moving_average,
+        # The heads' outputs are the pose itself: quantizing them to 8 bits would put a step of
+        # range/255 on log z and on every logit (1.4 % of distance for a typical range). The Gemms still run
+        # on int8 weights and activations; only their outputs stay float.
+        "OpTypesToExcludeOutputQuantization": ["Gemm"] if settings.float_head_outputs else [],
         # Not "CalibMaxIntermediateOutputs": in onnxruntime 1.32 MinMaxCalibrater.collect_data drops the
         # collected batches when that limit is reached instead of merging their ranges.
     }

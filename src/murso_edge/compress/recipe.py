@@ -59,6 +59,7 @@ class QuantizeSettings(_Strict):
     calibration: CalibrationSettings = CalibrationSettings()
     equalize: EqualizeSettings = EqualizeSettings()
     bias_correction: bool = False
+    float_head_outputs: bool = True  # int8 head Gemms with float outputs (no 8-bit step on the pose)
     keep_float: list[str] = []  # module paths or glob patterns (e.g. "ori.*", "features.1.*")
     opset: int = Field(17, ge=13)
 

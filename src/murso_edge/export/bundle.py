@@ -33,19 +33,24 @@ def _write_json(path: Path, obj: Any) -> None:
     path.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
-def export_bundle(recipe: QuantizeRecipe, out: Path, target: str | None = None) -> dict[str, Any]:
+def export_bundle(
+    recipe: QuantizeRecipe, out: Path, target: str | None = None, precision: str = "int8"
+) -> dict[str, Any]:
+    """Bundle the quantize stage's ``model_int8.onnx`` (or, with ``precision="fp32"``, its float twin)."""
     qdir = Path(recipe.output)
     report_path = qdir / "report.json"
     if not report_path.is_file():
         raise UserError(f"{report_path}: no quantize report; run 'murso-edge quantize --recipe ...' first")
     report = json.loads(report_path.read_text())
-    int8 = qdir / "model_int8.onnx"
-    if not int8.is_file() or sha256_file(int8) != report["files"]["model_int8.onnx"]["sha256"]:
-        raise UserError(f"{int8}: missing or not the artifact the report describes (re-run quantize)")
-    proto = onnx.load(str(int8))
+    if precision not in ("int8", "fp32"):
+        raise UserError(f"--precision {precision!r}: expected int8 or fp32")
+    art = qdir / f"model_{precision}.onnx"
+    if not art.is_file() or sha256_file(art) != report["files"][art.name]["sha256"]:
+        raise UserError(f"{art}: missing or not the artifact the report describes (re-run quantize)")
+    proto = onnx.load(str(art))
     meta = get_meta(proto)
     if meta is None:
-        raise UserError(f"{int8}: no murso_edge metadata")
+        raise UserError(f"{art}: no murso_edge metadata")
     profile = None
     if target:
         from murso_edge.budget.targets import load_target
@@ -99,6 +104,7 @@ def export_bundle(recipe: QuantizeRecipe, out: Path, target: str | None = None) 
             "format": BUNDLE_FORMAT,
             "format_version": 1,
             "model": "model.onnx",
+            "precision": precision,
             "runtime": "run.py",
             "inputs": {"image": ["batch", 3, pre.input_height, pre.input_width]},
             "outputs": {"position": ["batch", 3], "quaternion": ["batch", 4]},
@@ -108,6 +114,7 @@ def export_bundle(recipe: QuantizeRecipe, out: Path, target: str | None = None) 
                 "evaluated_on": report["data"],
                 "float": {k: report["float"][k] for k in ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images")},
                 "int8": {k: report["int8"][k] for k in ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images")},
+                "this_bundle": "int8" if precision == "int8" else "float_onnx",
                 "degradation": report["degradation"],
                 "training": meta.training.get("data", ""),
             },

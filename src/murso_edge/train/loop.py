@@ -112,7 +112,9 @@ def _make_model(recipe: TrainRecipe) -> MobileURSONet:
     return model
 
 
-def train(recipe: TrainRecipe, resume: bool = False, max_images: int | None = None) -> Path:
+def train(
+    recipe: TrainRecipe, resume: bool = False, max_images: int | None = None, resume_from: Path | None = None
+) -> Path:
     """Train per ``recipe``; returns the path of the final checkpoint (``model.pt`` in ``out_dir``).
 
     ``max_images`` stops early (after that many images in total) with a resumable ``last.pt``, for tests and
@@ -146,10 +148,13 @@ def train(recipe: TrainRecipe, resume: bool = False, max_images: int | None = No
 
     state: dict[str, Any] = {"images_seen": 0, "log": [], "wall_s": 0.0}
     last = out / "last.pt"
-    if resume:
-        if not last.is_file():
-            raise UserError(f"{last}: no checkpoint to resume from")
-        ck = torch.load(last, map_location="cpu", weights_only=True)
+    if resume or resume_from is not None:
+        src = Path(resume_from) if resume_from is not None else last
+        if not src.is_file():
+            raise UserError(f"{src}: no checkpoint to resume from")
+        ck = torch.load(src, map_location="cpu", weights_only=True)
+        if not isinstance(ck, dict) or "train_state" not in ck:
+            raise UserError(f"{src}: not a resumable training checkpoint (no train_state)")
         model.load_state_dict(ck["state_dict"])
         opt.load_state_dict(ck["train_state"]["optimizer"])
         torch.set_rng_state(ck["train_state"]["torch_rng"])

@@ -90,3 +90,53 @@ def release(src: Path, out: Path, n_test: int = 500, curve: Path | None = None) 
     if curve is not None and log:
         plot_curve(log, curve, f"{out.stem}: validation (synthetic val split, {len(log)} points)")
     return card
+
+
+def card_markdown(card: dict[str, Any], curve_png: str | None = None) -> str:
+    """The model card as Markdown, every figure taken from the measured card."""
+    tr, te = card["training"], card["test"]
+    sc = tr["scene"]
+    lines = [
+        f"# Model card: `{card['model']}`",
+        "",
+        f"Mobile-URSONet, MobileNet-v2 width {card['variant']['width_mult']}, soft classification with "
+        f"{card['variant']['bins']} bins per Euler angle ({card['variant']['parameters']:,} parameters), position "
+        f"head predicting `{card['variant']['position_encoding']}`. Input {card['input_size'][0]}x"
+        f"{card['input_size'][1]} (the paper uses 384x240; two CPU cores set this one).",
+        "",
+        "## Training",
+        "",
+        f"- Data: {tr['data']}; distances {sc.get('distance_min')}-{sc.get('distance_max')} m (log-normal, "
+        f"median {sc.get('distance_median')} m), Earth behind {100 * sc.get('earth_probability', 0):.0f} % of images.",
+        f"- Optimiser: {tr['optimizer'].get('name')} lr {tr['optimizer'].get('lr')}, {tr['optimizer'].get('schedule')} "
+        f"schedule, warm-up {tr['optimizer'].get('warmup_images')} images, weight decay "
+        f"{tr['optimizer'].get('weight_decay')}; batch {tr['batch_size']}.",
+        f"- Images seen: {tr['images_seen']:,} of {tr['planned_images']:,} planned "
+        f"({tr['epochs_of_10200']:.1f} SPEED-sized epochs of 10,200); wall time {tr['wall_time_h']} h on "
+        f"{tr['device']} ({tr['threads']} threads). Training {'complete' if tr['complete'] else 'NOT complete'}.",
+        "",
+        f"## Held-out test ({te['split']}, {te['n_images']} images)",
+        "",
+        "| ESA | e_q mean (deg) | e_q median (deg) | e_t (rel) | e_t (m) |",
+        "|---|---|---|---|---|",
+        f"| {te['esa']:.4f} | {te['e_q_deg']:.2f} | {te['e_q_deg_median']:.2f} | {te['e_t_rel']:.4f} | {te['e_t_m']:.3f} |",
+        "",
+        "| distance (m) | images | ESA | e_q (deg) | e_t (rel) |",
+        "|---|---|---|---|---|",
+    ]
+    for r in te.get("by_distance", []):
+        lo, hi = r["range_m"]
+        lines.append(f"| {lo:g}-{hi:g} | {r['n_images']} | {r['esa']:.4f} | {r['e_q_deg']:.2f} | {r['e_t_rel']:.4f} |")
+    lines += ["", f"Reproduce: `{card['command']}`", "", "## Learning curve (validation split, seed 1)", ""]
+    if curve_png:
+        lines += [f"![learning curve]({curve_png})", ""]
+    lines += [
+        "| images seen | epoch | lr | val ESA | val e_q mean (deg) | val e_q median (deg) | val e_t (rel) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in card["learning_curve"]:
+        lines.append(
+            f"| {r['images_seen']:,} | {r['epoch']:.1f} | {r['lr']:.2e} | {r['val_esa']:.4f} | "
+            f"{r['val_e_q_deg']:.2f} | {r['val_e_q_deg_median']:.2f} | {r['val_e_t_rel']:.4f} |"
+        )
+    return "\n".join(lines) + "\n"
