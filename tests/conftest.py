@@ -26,3 +26,30 @@ def tiny_checkpoint(tmp_path_factory):
     )
     save_checkpoint(m, meta, path)
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_int8(tmp_path_factory, tiny_checkpoint):
+    """The tiny model quantized once: {'recipe': recipe path, 'out': quantize output folder}."""
+    import yaml
+    from typer.testing import CliRunner
+
+    from murso_edge.cli.main import app
+
+    d = tmp_path_factory.mktemp("tiny_int8")
+    cal = d / "cal.yaml"
+    cal.write_text(yaml.safe_dump({"kind": "synthetic", "split": "calib", "n": 8}))
+    rec = d / "int8.yaml"
+    rec.write_text(
+        yaml.safe_dump(
+            {
+                "model": {"path": str(tiny_checkpoint)},
+                "eval": {"n": 12},
+                "calibration": str(cal),
+                "output": str(d / "int8"),
+            }
+        )
+    )
+    r = CliRunner().invoke(app, ["quantize", "--recipe", str(rec)])
+    assert r.exit_code == 0, r.output
+    return {"recipe": rec, "out": d / "int8"}

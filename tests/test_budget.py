@@ -72,26 +72,10 @@ def test_tiny_graph_by_hand():
     assert rep.peak_activation_bytes == 1792
 
 
-def test_qdq_artifact_bytes_and_int8_estimate(tmp_path, tiny_checkpoint):
+def test_qdq_artifact_bytes_and_int8_estimate(tiny_int8):
     """The real QDQ artifact and the float-graph estimate agree on parameter bytes."""
-    import yaml
-
-    cal = tmp_path / "cal.yaml"
-    cal.write_text(yaml.safe_dump({"kind": "synthetic", "split": "calib", "n": 4}))
-    rec = tmp_path / "r.yaml"
-    rec.write_text(
-        yaml.safe_dump(
-            {
-                "model": {"path": str(tiny_checkpoint)},
-                "eval": {"n": 4},
-                "calibration": str(cal),
-                "output": str(tmp_path / "q"),
-            }
-        )
-    )
-    assert runner.invoke(app, ["quantize", "--recipe", str(rec)]).exit_code == 0
-    q = analyse(tmp_path / "q" / "model_int8.onnx")
-    f = analyse(tmp_path / "q" / "model_fp32.onnx")
+    q = analyse(tiny_int8["out"] / "model_int8.onnx")
+    f = analyse(tiny_int8["out"] / "model_fp32.onnx")
     assert q.quantized and not f.quantized
     assert q.params == f.params and q.macs == f.macs
     assert f.param_bytes == 4 * f.params
@@ -122,26 +106,8 @@ def test_user_profile_by_path(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def int8_report(tmp_path_factory, tiny_checkpoint):
-    import yaml
-
-    d = tmp_path_factory.mktemp("gate")
-    cal = d / "cal.yaml"
-    cal.write_text(yaml.safe_dump({"kind": "synthetic", "split": "calib", "n": 4}))
-    rec = d / "r.yaml"
-    rec.write_text(
-        yaml.safe_dump(
-            {
-                "model": {"path": str(tiny_checkpoint)},
-                "eval": {"n": 4},
-                "calibration": str(cal),
-                "output": str(d / "int8"),
-            }
-        )
-    )
-    r = runner.invoke(app, ["quantize", "--recipe", str(rec)])
-    assert r.exit_code == 0, r.output
-    return d / "int8" / "report.json"
+def int8_report(tiny_int8):
+    return tiny_int8["out"] / "report.json"
 
 
 def _gate(report, *extra):

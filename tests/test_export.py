@@ -76,22 +76,10 @@ def test_in_graph_decoding_of_two_bins_average():
 
 
 @pytest.fixture(scope="module")
-def bundle(tmp_path_factory, tiny_checkpoint):
+def bundle(tmp_path_factory, tiny_checkpoint, tiny_int8):
     d = tmp_path_factory.mktemp("bundle")
-    cal = d / "cal.yaml"
-    cal.write_text(yaml.safe_dump({"kind": "synthetic", "split": "calib", "n": 8}))
-    rec = d / "r.yaml"
-    rec.write_text(
-        yaml.safe_dump(
-            {
-                "model": {"path": str(tiny_checkpoint)},
-                "eval": {"n": 12},
-                "calibration": str(cal),
-                "output": str(d / "int8"),
-            }
-        )
-    )
-    assert runner.invoke(app, ["quantize", "--recipe", str(rec)]).exit_code == 0
+    (d / "int8").symlink_to(tiny_int8["out"])
+    rec = tiny_int8["recipe"]
     r = runner.invoke(app, ["export", "--recipe", str(rec), "--out", str(d / "bundle"), "--target", "zu3eg"])
     assert r.exit_code == 0, r.output
     # the quantize report's evaluation images (synthetic test split, seed 3), written losslessly to disk

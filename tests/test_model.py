@@ -100,3 +100,11 @@ def test_uv_logz_position_roundtrip():
 
     t = torch.tensor([[0.5, -0.3, 8.0], [-1.0, 2.0, 15.0]])
     assert torch.allclose(decode_position(encode_position(t, "uv_logz"), "uv_logz"), t, atol=1e-5)
+
+
+def test_public_api():
+    import murso_edge
+    from murso_edge.metrics import esa_score
+
+    m = murso_edge.MobileURSONet(bins=None)
+    assert m.config.ori_outputs == 4 and callable(murso_edge.load_checkpoint) and callable(esa_score)

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 from xml.sax.saxutils import escape
@@ -22,6 +20,7 @@ from murso_edge.budget.graph import analyse
 from murso_edge.budget.targets import TargetProfile
 from murso_edge.config import load_config
 from murso_edge.errors import UserError
+from murso_edge.io import atomic_write
 
 Limit = float | int | str | None
 
@@ -82,7 +81,7 @@ def _report(path: Path) -> dict[str, Any]:
 
 
 def _artifact(report_path: Path, rep: dict[str, Any]) -> Path:
-    from murso_edge.compress.pipeline import sha256_file
+    from murso_edge.runtime.board import sha256_file
 
     art = report_path.parent / "model_int8.onnx"
     if not art.is_file():
@@ -211,9 +210,7 @@ def write_gate_outputs(g: dict[str, Any], out_dir: Path) -> dict[str, Path]:
     files = {"gate.json": json.dumps(g, indent=2) + "\n", "gate.md": gate_markdown(g), "junit.xml": gate_junit(g)}
     paths = {}
     for name, text in files.items():
-        fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{name}.", suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
+        with atomic_write(out_dir / name) as f:
             f.write(text)
-        os.replace(tmp, out_dir / name)
         paths[name] = out_dir / name
     return paths

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from murso_edge.data.preprocess import to_input
 from murso_edge.data.synthetic import SPLIT_SEEDS, SceneSpec
 from murso_edge.errors import UserError
+from murso_edge.io import atomic_write
 from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
 
 
@@ -118,7 +119,5 @@ def stratified_speed_list(root: Path, split: str, n: int, seed: int = 0) -> Cali
 
 
 def write_calibration_set(cs: CalibrationSet, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(yaml.safe_dump(cs.model_dump(exclude_none=True), sort_keys=False))
-    tmp.replace(path)
+    with atomic_write(path) as f:
+        yaml.safe_dump(cs.model_dump(exclude_none=True), f, sort_keys=False)

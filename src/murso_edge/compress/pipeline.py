@@ -7,10 +7,7 @@ hidden staging folder first and renamed into place at the end, so a failed run l
 
 from __future__ import annotations
 
-import hashlib
-import os
 import platform
-import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -26,25 +23,20 @@ from murso_edge.compress.equalize import equalize, range_spread
 from murso_edge.compress.fold import fold_batchnorm
 from murso_edge.compress.ptq import quantize_int8
 from murso_edge.compress.recipe import QuantizeRecipe
+from murso_edge.compress.report import write_reports
 from murso_edge.config import load_config
 from murso_edge.data.sources import open_dataset
 from murso_edge.errors import UserError
 from murso_edge.evaluate import evaluate_predictor, torch_predictor
 from murso_edge.export.onnx_graph import export_onnx, get_meta, prune_unused, save_onnx_atomic, set_meta
+from murso_edge.io import staged_dir
 from murso_edge.model.checkpoint import load_checkpoint
 from murso_edge.model.ursonet import count_parameters
+from murso_edge.runtime.board import sha256_file
 from murso_edge.runtime.ort import OrtPosePredictor, make_session
 from murso_edge.runtime.timing import time_interleaved
 
 METRIC_KEYS = ("esa", "e_q_deg", "e_q_deg_median", "e_t_rel", "e_t_m", "n_images")
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def initializer_bytes(proto: onnx.ModelProto) -> int:
@@ -97,24 +89,9 @@ def run_quantize(recipe: QuantizeRecipe, recipe_path: str = "<recipe>") -> dict[
         raise UserError(f"{recipe.calibration}: calibration set is empty (0 images)")
     pre = meta.preprocessing
 
-    out = Path(recipe.output)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    shutil.rmtree(stage, ignore_errors=True)
-    stage.mkdir()
-    try:
+    with staged_dir(recipe.output) as stage:
         report = _run_in(stage, recipe, model, meta, eval_data, cal_data, pre)
-        from murso_edge.compress.report import write_reports
-
         write_reports(stage, report)
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        if out.exists():
-            out.rename(old)
-        stage.rename(out)
-        shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
     return report
 
 

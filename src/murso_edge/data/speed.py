@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -18,6 +16,7 @@ import numpy as np
 from murso_edge.data.base import PoseSample
 from murso_edge.data.geometry import Camera
 from murso_edge.errors import UserError
+from murso_edge.io import atomic_write
 
 SPEED_SPLITS = ("train", "test", "real", "real_test")
 SPEEDPLUS_SPLITS = ("synthetic/train", "synthetic/validation", "lightbox/test", "sunlamp/test")
@@ -149,14 +148,10 @@ def split_train_val(data, seed: int = 0, val_fraction: float = 0.15) -> tuple[Su
 
 def write_submission(path: Path | str, names: list[str], q: np.ndarray, t: np.ndarray) -> None:
     """Kelvins submission CSV: no header, ``filename, qw, qx, qy, qz, x, y, z`` per row (written atomically)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w", newline="") as f:
+    with atomic_write(path, newline="") as f:
         w = csv.writer(f)
         for n, qi, ti in zip(names, q, t):
             w.writerow([n, *(f"{v:.8f}" for v in qi), *(f"{v:.6f}" for v in ti)])
-    os.replace(tmp, path)
 
 
 def write_speed_folder(out: Path | str, samples, split: str = "train", quality: int = 95, ext: str = "jpg") -> Path:
@@ -179,7 +174,6 @@ def write_speed_folder(out: Path | str, samples, split: str = "train", quality: 
         labels.append(
             {"filename": name, "q_vbs2tango": [float(v) for v in s.q], "r_Vo2To_vbs_true": [float(v) for v in s.t]}
         )
-    tmp = out / f".{split}.json.tmp"
-    tmp.write_text(json.dumps(labels, indent=1))
-    os.replace(tmp, out / f"{split}.json")
+    with atomic_write(out / f"{split}.json") as f:
+        json.dump(labels, f, indent=1)
     return out

@@ -10,7 +10,6 @@ renamed into place.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -18,13 +17,15 @@ from typing import Any
 import numpy as np
 import onnx
 
-from murso_edge.compress.pipeline import sha256_file, versions
+from murso_edge.compress.pipeline import versions
 from murso_edge.compress.recipe import QuantizeRecipe
 from murso_edge.errors import UserError
 from murso_edge.export.decode_graph import SQUARINGS, append_decoding
 from murso_edge.export.onnx_graph import get_meta, save_onnx_atomic, set_meta
+from murso_edge.io import staged_dir
 from murso_edge.model.orientation import OrientationBins
 from murso_edge.runtime import board
+from murso_edge.runtime.board import sha256_file
 
 BUNDLE_FORMAT = "murso-edge-bundle"
 
@@ -60,12 +61,7 @@ def export_bundle(
     decoded = append_decoding(proto, meta.model.bins, meta.model.position_encoding)
     set_meta(decoded, meta)
 
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    shutil.rmtree(stage, ignore_errors=True)
-    stage.mkdir()
-    try:
+    with staged_dir(out) as stage:
         save_onnx_atomic(decoded, stage / "model.onnx")
         pre = meta.preprocessing
         _write_json(
@@ -124,12 +120,4 @@ def export_bundle(
             "versions": versions(),
         }
         _write_json(stage / "manifest.json", manifest)
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        if out.exists():
-            out.rename(old)
-        stage.rename(out)
-        shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
     return manifest

@@ -16,6 +16,7 @@ from pathlib import Path
 import onnx
 import torch
 
+from murso_edge.io import atomic_write
 from murso_edge.model.checkpoint import CheckpointMeta
 
 META_KEY = "murso_edge"
@@ -69,15 +70,8 @@ def get_meta(proto: onnx.ModelProto) -> CheckpointMeta | None:
 
 def save_onnx_atomic(proto: onnx.ModelProto, path: Path | str) -> None:
     """Serialise deterministically to a temp file, then rename."""
-    import os
-    import tempfile
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "wb") as f:
+    with atomic_write(path, "wb") as f:
         f.write(proto.SerializeToString(deterministic=True))
-    os.replace(tmp, path)
 
 
 def prune_unused(proto: onnx.ModelProto) -> onnx.ModelProto:

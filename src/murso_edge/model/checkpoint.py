@@ -8,8 +8,6 @@ from the tensor shapes and the SPEED defaults fill in the rest.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,6 +15,7 @@ from typing import Any
 import torch
 
 from murso_edge.errors import UserError
+from murso_edge.io import atomic_write
 from murso_edge.model.ursonet import MobileURSONet, ModelConfig
 
 FORMAT = "murso-edge-checkpoint"
@@ -60,16 +59,8 @@ class CheckpointMeta:
 
 def atomic_torch_save(obj: Any, path: Path | str) -> None:
     """Write to a temporary file in the same folder, then rename: a reader never sees half a checkpoint."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "wb") as f:
+        torch.save(obj, f)
 
 
 def checkpoint_dict(model: MobileURSONet, meta: CheckpointMeta) -> dict[str, Any]:

@@ -27,6 +27,7 @@ from murso_edge.data.preprocess import to_input
 from murso_edge.data.synthetic import SyntheticDataset
 from murso_edge.errors import UserError
 from murso_edge.evaluate import evaluate_predictor
+from murso_edge.io import atomic_write
 from murso_edge.model.checkpoint import (
     CheckpointMeta,
     Preprocessing,
@@ -268,15 +269,12 @@ def _validate(model, val_data, pre, device, recipe, state, run_loss, lr) -> dict
 def _write_log(out: Path, log: list[dict[str, Any]]) -> None:
     if not log:
         return
-    tmp = out / ".log.csv.tmp"
-    with tmp.open("w", newline="") as f:
+    with atomic_write(out / "log.csv", newline="") as f:
         wr = csv.DictWriter(f, fieldnames=list(log[0].keys()))
         wr.writeheader()
         wr.writerows(log)
-    os.replace(tmp, out / "log.csv")
-    tmpj = out / ".log.json.tmp"
-    tmpj.write_text(json.dumps(log, indent=1))
-    os.replace(tmpj, out / "log.json")
+    with atomic_write(out / "log.json") as f:
+        json.dump(log, f, indent=1)
 
 
 def _training_meta(recipe: TrainRecipe, state: dict[str, Any]) -> dict[str, Any]:

@@ -119,7 +119,8 @@ def card_markdown(card: dict[str, Any], curve_png: str | None = None) -> str:
         "",
         "| ESA | e_q mean (deg) | e_q median (deg) | e_t (rel) | e_t (m) |",
         "|---|---|---|---|---|",
-        f"| {te['esa']:.4f} | {te['e_q_deg']:.2f} | {te['e_q_deg_median']:.2f} | {te['e_t_rel']:.4f} | {te['e_t_m']:.3f} |",
+        f"| {te['esa']:.4f} | {te['e_q_deg']:.2f} | {te['e_q_deg_median']:.2f} | {te['e_t_rel']:.4f} "
+        f"| {te['e_t_m']:.3f} |",
         "",
         "| distance (m) | images | ESA | e_q (deg) | e_t (rel) |",
         "|---|---|---|---|---|",
