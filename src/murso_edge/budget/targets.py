@@ -15,7 +15,14 @@ from pydantic import BaseModel, ConfigDict, Field
 from murso_edge.config import load_config
 from murso_edge.errors import UserError
 
+# Shipped profiles live in the project's recipes/targets/ (next to src/ in a checkout or editable install).
 TARGETS_DIR = Path(__file__).resolve().parents[3] / "recipes" / "targets"
+
+
+def _targets_dirs() -> list[Path]:
+    """Where profiles are looked up by name: the current project's recipes/targets/ first, then the shipped ones."""
+    cwd = Path.cwd() / "recipes" / "targets"
+    return [cwd, TARGETS_DIR] if cwd.resolve() != TARGETS_DIR.resolve() else [TARGETS_DIR]
 
 
 class Throughput(BaseModel):
@@ -69,7 +76,7 @@ class TargetProfile(BaseModel):
 
 
 def available_targets() -> list[str]:
-    return sorted(p.stem for p in TARGETS_DIR.glob("*.yaml"))
+    return sorted({p.stem for d in _targets_dirs() for p in d.glob("*.yaml")})
 
 
 def load_target(name_or_path: str) -> TargetProfile:
@@ -77,7 +84,7 @@ def load_target(name_or_path: str) -> TargetProfile:
     p = Path(name_or_path)
     if p.suffix in (".yaml", ".yml") or p.exists():
         return load_config(TargetProfile, p)
-    path = TARGETS_DIR / f"{name_or_path}.yaml"
-    if not path.is_file():
-        raise UserError(f"unknown target {name_or_path!r} (known: {', '.join(available_targets())}; or a YAML path)")
-    return load_config(TargetProfile, path)
+    for d in _targets_dirs():
+        if (d / f"{name_or_path}.yaml").is_file():
+            return load_config(TargetProfile, d / f"{name_or_path}.yaml")
+    raise UserError(f"unknown target {name_or_path!r} (known: {', '.join(available_targets())}; or a YAML path)")

@@ -225,7 +225,7 @@ def quantize(
     from murso_edge.config import load_config
 
     cfg = load_config(QuantizeRecipe, recipe, set_)
-    r = run_quantize(cfg, str(recipe))
+    r = run_quantize(cfg)
     t = Table(title=f"{cfg.name}: float vs int8 on {r['data']['eval']} ({r['data']['n_images']} images)")
     for col in ("model", "ESA", "e_q (deg)", "e_t (rel)", "e_t (m)", "size (B)", "latency (ms)"):
         t.add_column(col, justify="right")

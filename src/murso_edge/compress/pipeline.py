@@ -77,7 +77,7 @@ def load_calibration(path: str) -> CalibrationSet:
     return cs
 
 
-def run_quantize(recipe: QuantizeRecipe, recipe_path: str = "<recipe>") -> dict[str, Any]:
+def run_quantize(recipe: QuantizeRecipe) -> dict[str, Any]:
     """Run the stage and return the report (also written to ``<output>/report.json`` and ``report.md``)."""
     torch.manual_seed(recipe.seed)
     np.random.seed(recipe.seed)
@@ -85,8 +85,6 @@ def run_quantize(recipe: QuantizeRecipe, recipe_path: str = "<recipe>") -> dict[
     model, meta = load_checkpoint(recipe.model.path, recipe.model.bins)
     eval_data = open_dataset(recipe.eval.data, recipe.eval.split, meta, recipe.eval.n)
     cal_data = cal_set.dataset(meta)
-    if len(cal_data) == 0:
-        raise UserError(f"{recipe.calibration}: calibration set is empty (0 images)")
     pre = meta.preprocessing
 
     with staged_dir(recipe.output) as stage:
