@@ -24,8 +24,10 @@ def test_stratified_list_spans_distances(tmp_path):
     assert r.exit_code == 0, r.output
     cs = load_config(CalibrationSet, out)
     assert cs.kind == "speed_list" and len(cs.files) == 4
-    labels = {e["filename"]: np.linalg.norm(e["r_Vo2To_vbs_true"])
-              for e in json.loads((tmp_path / "speed" / "train.json").read_text())}
+    labels = {
+        e["filename"]: np.linalg.norm(e["r_Vo2To_vbs_true"])
+        for e in json.loads((tmp_path / "speed" / "train.json").read_text())
+    }
     dist = sorted(labels.values())
     picked = sorted(labels[f] for f in cs.files)
     # one image from each distance quartile: the nearest pick is in the first 5, the farthest in the last 5
@@ -37,6 +39,7 @@ def test_stratified_list_spans_distances(tmp_path):
 def test_calib_list_rejects_bad_n(tmp_path):
     ds = SyntheticDataset(8, 3, Camera.speed().resized(96, 60))
     write_speed_folder(tmp_path / "speed", (ds[i] for i in range(3)), "train")
-    r = runner.invoke(app, ["calib-list", "--data", str(tmp_path / "speed"), "--n", "10",
-                            "--out", str(tmp_path / "c.yaml")])
+    r = runner.invoke(
+        app, ["calib-list", "--data", str(tmp_path / "speed"), "--n", "10", "--out", str(tmp_path / "c.yaml")]
+    )
     assert r.exit_code == 2 and "between 1 and 3" in r.output

@@ -58,3 +58,21 @@ def test_resume_from_a_copied_checkpoint(tmp_path):
     ma, _ = load_checkpoint(full)
     mc, _ = load_checkpoint(resumed)
     assert all(torch.equal(a, c) for a, c in zip(ma.state_dict().values(), mc.state_dict().values()))
+
+
+def test_trains_on_a_speed_folder(tmp_path):
+    """source: speed reads a SPEED folder (full-size JPEGs), shrinks frames and trains; validation on its 15 %."""
+    from murso_edge.data.geometry import Camera
+    from murso_edge.data.speed import write_speed_folder
+    from murso_edge.data.synthetic import SyntheticDataset
+
+    ds = SyntheticDataset(4, 14, Camera.speed().resized(320, 200))
+    write_speed_folder(tmp_path / "speed", (ds[i] for i in range(14)), "train")
+    r = _recipe(
+        tmp_path / "run",
+        total_images=8,
+        data={"source": "speed", "root": str(tmp_path / "speed"), "input_size": [64, 40], "workers": 0},
+    )
+    out = train(r)
+    m, meta = load_checkpoint(out)
+    assert meta.training["images_seen"] == 8 and meta.preprocessing.input_width == 64

@@ -57,13 +57,24 @@ class TrainStream(Dataset):
             n = len(self.base)
             perm = np.random.default_rng([r.seed, i // n]).permutation(n)
             s = self.base[int(perm[i % n])]
+        img, cam = s.image, self.cam
+        if img.shape[:2] != (self.pre.input_height, self.pre.input_width):
+            # shrink full frames first (intrinsics scaled with them): augmenting 1920x1200 would cost 100x more
+            img = _shrink(img, self.pre.input_width, self.pre.input_height)
+            cam = cam.resized(self.pre.input_width, self.pre.input_height)
         rng = np.random.default_rng([r.seed, i, 7])
-        img, q, t = augment(s.image, s.q, s.t, self.cam, r.data.augment, rng)
+        img, q, t = augment(img, s.q, s.t, cam, r.data.augment, rng)
         return (
             torch.from_numpy(to_input(img, self.pre)),
             torch.from_numpy(np.asarray(q, np.float32)),
             torch.from_numpy(np.asarray(t, np.float32)),
         )
+
+
+def _shrink(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    import cv2
+
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
 
 
 def lr_at(recipe: TrainRecipe, images_seen: int) -> float:
