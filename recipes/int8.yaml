@@ -16,6 +16,8 @@ quantize:
   calibration: {method: minmax}
   equalize: {enabled: false}
   bias_correction: false
-  keep_float: []
+  # The 3-channel stem conv stays float: it sees the raw normalised image, holds 0.03 % of the weights, and its
+  # int8 kernel is slower than fp32 on x86 (profiled: 238 us vs 121 us per frame at 192x120).
+  keep_float: ["features.0.0"]
 latency: {runs: 30, threads: 1}
 output: out/int8
