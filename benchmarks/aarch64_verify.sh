@@ -62,10 +62,14 @@ if [ ! -d "$SITE/onnxruntime" ]; then
     --platform manylinux2014_aarch64 onnxruntime numpy opencv-python-headless
 fi
 
+# Emulate the board's core, not qemu's default "max" CPU: a Cortex-A53 is ARMv8.0 without the dot-product and
+# i8mm extensions, so onnxruntime picks the int8 kernels a Zynq UltraScale+ really runs. QEMU_CPU overrides.
+QEMU_CPU=${QEMU_CPU:-cortex-a53}
 run_arm() {
-  PYTHONPATH="$SITE" PYTHONHOME="$ROOT/usr" qemu-aarch64-static -L "$ROOT" "$ROOT/usr/bin/python$PYVER" "$@"
+  PYTHONPATH="$SITE" PYTHONHOME="$ROOT/usr" qemu-aarch64-static -cpu "$QEMU_CPU" -L "$ROOT" \
+    "$ROOT/usr/bin/python$PYVER" "$@"
 }
-run_arm -c "import platform, numpy, onnxruntime, cv2; print('emulated', platform.machine(), 'numpy', numpy.__version__, 'onnxruntime', onnxruntime.__version__, 'opencv', cv2.__version__)"
+run_arm -c "import platform, numpy, onnxruntime, cv2; print('emulated $QEMU_CPU', platform.machine(), 'numpy', numpy.__version__, 'onnxruntime', onnxruntime.__version__, 'opencv', cv2.__version__)"
 run_arm "$BUNDLE/run.py" --bundle "$BUNDLE" --images "$IMAGES" --out "$WORK/aarch64.csv" \
   --timing "$WORK/aarch64-timing.csv" --threads 1
 

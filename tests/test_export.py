@@ -131,13 +131,37 @@ def _run_board(bundle_dir, images, out, block_torch=True):
 
 def test_bundle_contents_and_manifest(bundle):
     files = sorted(p.name for p in (bundle / "bundle").iterdir())
-    assert files == ["decoding.json", "manifest.json", "model.onnx", "preprocess.json", "run.py"]
+    assert files == ["decoding.json", "manifest.json", "model.onnx", "model.qdq.onnx", "preprocess.json", "run.py"]
     man = json.loads((bundle / "bundle" / "manifest.json").read_text())
-    assert set(man["files"]) == {"decoding.json", "model.onnx", "preprocess.json", "run.py"}
+    assert set(man["files"]) == {"decoding.json", "model.onnx", "model.qdq.onnx", "preprocess.json", "run.py"}
     assert man["target"]["name"] == "zu3eg" and "onnxruntime" in man["versions"]
     assert man["model_card"]["int8"]["n_images"] == 12
-    m = onnx.load(str(bundle / "bundle" / "model.onnx"))
-    assert [o.name for o in m.graph.output] == ["position", "quaternion"]
+    assert man["graph"]["pre_optimized"] and man["graph"]["portable_model"] == "model.qdq.onnx"
+    for name in ("model.onnx", "model.qdq.onnx"):
+        m = onnx.load(str(bundle / "bundle" / name))
+        assert [o.name for o in m.graph.output] == ["position", "quaternion"]
+    qdq = onnx.load(str(bundle / "bundle" / "model.qdq.onnx"))
+    assert {n.domain for n in qdq.graph.node} <= {"", "ai.onnx"}  # standard operators only: portable to TVM etc.
+    opt = onnx.load(str(bundle / "bundle" / "model.onnx"))
+    domains = {n.domain for n in opt.graph.node}
+    assert "com.microsoft" in domains and "com.microsoft.nchwc" not in domains  # fused int8, no x86-only layout
+
+
+def test_pre_optimized_graph_is_what_the_host_evaluates(bundle):
+    """The board runs model.onnx unoptimised; the host's portable session over model.qdq.onnx gives the same bits."""
+    import numpy as np
+    import onnxruntime as ort
+
+    from murso_edge.export.ort_optimize import portable_session
+
+    shape = json.loads((bundle / "bundle" / "manifest.json").read_text())["inputs"]["image"][1:]
+    x = np.random.default_rng(0).normal(size=(2, *shape)).astype(np.float32)
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    board = ort.InferenceSession(str(bundle / "bundle" / "model.onnx"), opts, providers=["CPUExecutionProvider"])
+    host = portable_session(bundle / "bundle" / "model.qdq.onnx")
+    for a, b in zip(board.run(None, {"image": x}), host.run(None, {"image": x})):
+        np.testing.assert_array_equal(a, b)
     dec = json.loads((bundle / "bundle" / "decoding.json").read_text())
     assert len(dec["bin_quaternions"]) == 64 and len(dec["redundant_bins"]) > 0
 
@@ -188,3 +212,37 @@ def test_export_without_quantize_output_fails(tmp_path):
     r = runner.invoke(app, ["export", "--recipe", str(rec), "--out", str(tmp_path / "b")])
     assert r.exit_code == 2 and "run 'murso-edge quantize" in r.output
     assert not (tmp_path / "b").exists()
+
+
+def test_unfused_residual_add_matches_hand_arithmetic():
+    """QLinearAdd spelled as DQ, Add, Q computes round(((a - za) sa + (b - zb) sb) / sc) + zc, clamped (numpy here)."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    from murso_edge.export.ort_optimize import pre_optimized_session, unfuse_qlinear_add
+
+    sa, za, sb, zb, sc, zc = 0.05, 120, 0.03, 7, 0.07, 99
+    consts = [
+        numpy_helper.from_array(np.array(v, dtype=np.float32 if isinstance(v, float) else np.uint8), name)
+        for name, v in (("sa", sa), ("za", za), ("sb", sb), ("zb", zb), ("sc", sc), ("zc", zc))
+    ]
+    node = helper.make_node(
+        "QLinearAdd", ["a", "sa", "za", "b", "sb", "zb", "sc", "zc"], ["c"], name="res", domain="com.microsoft"
+    )
+    u8 = TensorProto.UINT8
+    g = helper.make_graph(
+        [node],
+        "g",
+        [helper.make_tensor_value_info("a", u8, [256]), helper.make_tensor_value_info("b", u8, [256])],
+        [helper.make_tensor_value_info("c", u8, [256])],
+        consts,
+    )
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid("com.microsoft", 1)])
+    assert unfuse_qlinear_add(m) == 1
+    assert [n.op_type for n in m.graph.node] == ["DequantizeLinear", "DequantizeLinear", "Add", "QuantizeLinear"]
+    rng = np.random.default_rng(1)
+    a, b = (rng.integers(0, 256, 256).astype(np.uint8) for _ in range(2))
+    (c,) = pre_optimized_session(m).run(None, {"a": a, "b": b})
+    fa = (a.astype(np.float32) - np.float32(za)) * np.float32(sa)
+    fb = (b.astype(np.float32) - np.float32(zb)) * np.float32(sb)
+    want = np.clip(np.rint((fa + fb) / np.float32(sc)) + zc, 0, 255).astype(np.uint8)
+    np.testing.assert_array_equal(c, want)

@@ -1,10 +1,12 @@
 """``murso-edge export``: the folder a user copies to the board.
 
-Contents: ``model.onnx`` (the int8 QDQ artifact with pose decoding appended, so the graph maps an image to
-``position`` and ``quaternion``), ``preprocess.json``, ``decoding.json`` (the bins' quaternions, for runtimes that
-would rather decode themselves), ``run.py`` (the torch-free board runtime) and ``manifest.json`` (sha256 of every
-file, the model card's metrics, the target profile, tool and library versions). Written to a staging folder and
-renamed into place.
+Contents: ``model.qdq.onnx`` (the int8 QDQ artifact with pose decoding appended, so the graph maps an image to
+``position`` and ``quaternion``; standard ONNX operators, the input for TVM or another runtime), ``model.onnx`` (the
+same graph as onnxruntime fuses it, saved offline without x86-only rewrites: what ``run.py`` runs, with graph
+optimisations off, so that x86 and ARM execute the same kernels; see ``export/ort_optimize.py``),
+``preprocess.json``, ``decoding.json`` (the bins' quaternions, for runtimes that would rather decode themselves),
+``run.py`` (the torch-free board runtime) and ``manifest.json`` (sha256 of every file, the model card's metrics, the
+target profile, tool and library versions). Written to a staging folder and renamed into place.
 """
 
 from __future__ import annotations
@@ -16,12 +18,14 @@ from typing import Any
 
 import numpy as np
 import onnx
+from onnxruntime import __version__ as ort_version
 
 from murso_edge.compress.pipeline import versions
 from murso_edge.compress.recipe import QuantizeRecipe
 from murso_edge.errors import UserError
 from murso_edge.export.decode_graph import SQUARINGS, append_decoding
 from murso_edge.export.onnx_graph import get_meta, save_onnx_atomic, set_meta
+from murso_edge.export.ort_optimize import HOST_ONLY_OPTIMIZERS, optimize_offline
 from murso_edge.io import staged_dir
 from murso_edge.model.orientation import OrientationBins
 from murso_edge.runtime import board
@@ -62,7 +66,8 @@ def export_bundle(
     set_meta(decoded, meta)
 
     with staged_dir(out) as stage:
-        save_onnx_atomic(decoded, stage / "model.onnx")
+        save_onnx_atomic(decoded, stage / "model.qdq.onnx")
+        optimize_offline(stage / "model.qdq.onnx", stage / "model.onnx")
         pre = meta.preprocessing
         _write_json(
             stage / "preprocess.json",
@@ -100,6 +105,12 @@ def export_bundle(
             "format": BUNDLE_FORMAT,
             "format_version": 1,
             "model": "model.onnx",
+            "graph": {
+                "pre_optimized": True,
+                "optimized_by": f"onnxruntime {ort_version} (ORT_ENABLE_ALL without {', '.join(HOST_ONLY_OPTIMIZERS)})",
+                "load_with": "graph optimizations disabled (ORT_DISABLE_ALL)",
+                "portable_model": "model.qdq.onnx",
+            },
             "precision": precision,
             "runtime": "run.py",
             "inputs": {"image": ["batch", 3, pre.input_height, pre.input_width]},

@@ -108,6 +108,10 @@ def run(bundle: Path, images: Path, out: Path, timing: Path | None = None, threa
     if threads:
         opts.intra_op_num_threads = threads
     opts.log_severity_level = 3
+    if manifest.get("graph", {}).get("pre_optimized"):
+        # The bundle holds onnxruntime's already-fused, ISA-neutral graph: run exactly that graph, so an ARM core and
+        # an x86 host execute the same kernels (and agree bit for bit on every int8 tensor).
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     sess = ort.InferenceSession(
         str(bundle / manifest.get("model", "model.onnx")), opts, providers=["CPUExecutionProvider"]
     )

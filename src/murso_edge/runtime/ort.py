@@ -11,6 +11,7 @@ import torch
 
 from murso_edge.errors import UserError
 from murso_edge.export.onnx_graph import get_meta
+from murso_edge.export.ort_optimize import portable_session
 from murso_edge.model.orientation import OrientationBins
 from murso_edge.model.ursonet import decode_orientation, decode_position
 
@@ -18,6 +19,7 @@ ort.set_default_logger_severity(3)
 
 
 def make_session(path: Path | str, threads: int | None = None) -> ort.InferenceSession:
+    """The host's fastest session (all of onnxruntime's rewrites): used for latency figures."""
     opts = ort.SessionOptions()
     if threads:
         opts.intra_op_num_threads = threads
@@ -41,7 +43,8 @@ class OrtPosePredictor:
         if meta is None:
             raise UserError(f"{path}: ONNX model has no murso_edge metadata (not written by murso-edge)")
         self.meta, self.path = meta, path
-        self.session = make_session(path, threads)
+        # Accuracy is measured on the kernels the board runs (see export/ort_optimize.py), not x86-only ones.
+        self.session = portable_session(path, threads)
         self.bins = OrientationBins(meta.model.bins) if meta.model.bins is not None else None
 
     def raw(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
