@@ -1,5 +1,8 @@
 """Latency of fp32 vs int8 onnxruntime (and torch eager fp32) at batch 1, interleaved, median of N runs.
 
+"int8 onnxruntime" is the QDQ model with every host rewrite; "int8 bundle graph" is the pre-optimised graph that a
+deploy bundle carries (no x86-only layouts, residual adds un-fused so that ARM and x86 agree bit for bit).
+
     python benchmarks/ort_latency.py --model out/int8 [--checkpoint models/reference-8bins.pt] [--threads 1]
 
 Prints one line per candidate and the int8 / fp32 ratio. Figures are for this machine's CPU, not a board.
@@ -17,6 +20,7 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
+from murso_edge.export.ort_optimize import portable_session
 from murso_edge.model.checkpoint import load_checkpoint
 from murso_edge.runtime.ort import OrtPosePredictor, make_session
 from murso_edge.runtime.timing import time_interleaved
@@ -42,9 +46,11 @@ def main() -> None:
         .astype(np.float32)
     )
     s32, s8 = make_session(fp32, a.threads), make_session(int8, a.threads)
+    s8b = portable_session(int8, a.threads)  # the graph a deploy bundle runs (ISA-neutral, residual adds un-fused)
     fns = {
         "fp32 onnxruntime": lambda: s32.run(None, {"image": x}),
         "int8 onnxruntime": lambda: s8.run(None, {"image": x}),
+        "int8 bundle graph": lambda: s8b.run(None, {"image": x}),
     }
     if a.checkpoint:
         torch.set_num_threads(a.threads)
@@ -65,9 +71,11 @@ def main() -> None:
     for k, v in res.items():
         print(f"  {k:18s} median {v['median_ms']:7.3f} ms   p90 {v['p90_ms']:7.3f} ms   min {v['min_ms']:7.3f} ms")
     ratio = res["int8 onnxruntime"]["median_ms"] / res["fp32 onnxruntime"]["median_ms"]
-    print(f"  ratio int8 / fp32 (onnxruntime, medians): {ratio:.3f}")
+    bundle_ratio = res["int8 bundle graph"]["median_ms"] / res["fp32 onnxruntime"]["median_ms"]
+    print(f"  ratio int8 / fp32 (onnxruntime, medians): {ratio:.3f}; bundle graph / fp32: {bundle_ratio:.3f}")
     if a.json:
-        a.json.write_text(json.dumps({"threads": a.threads, "runs": a.runs, "results": res, "ratio": ratio}, indent=2))
+        summary = {"threads": a.threads, "runs": a.runs, "results": res, "ratio": ratio, "bundle_ratio": bundle_ratio}
+        a.json.write_text(json.dumps(summary, indent=2))
 
 
 if __name__ == "__main__":
