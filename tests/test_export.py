@@ -246,3 +246,10 @@ def test_unfused_residual_add_matches_hand_arithmetic():
     fb = (b.astype(np.float32) - np.float32(zb)) * np.float32(sb)
     want = np.clip(np.rint((fa + fb) / np.float32(sc)) + zc, 0, 255).astype(np.uint8)
     np.testing.assert_array_equal(c, want)
+
+
+def test_inspect_points_from_the_fused_graph_to_the_qdq_model(bundle):
+    r = runner.invoke(app, ["inspect", str(bundle / "bundle" / "model.onnx")])
+    assert r.exit_code == 2 and "model.qdq.onnx" in r.output
+    r = runner.invoke(app, ["inspect", str(bundle / "bundle" / "model.qdq.onnx"), "--target", "zu3eg"])
+    assert r.exit_code == 0, r.output

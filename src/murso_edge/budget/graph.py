@@ -86,6 +86,12 @@ def _elem_size(elem_type: int) -> int:
 def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
     """Analyse ``model`` (a path or a ModelProto) at batch 1."""
     proto = onnx.load(str(model)) if not isinstance(model, onnx.ModelProto) else model
+    fused = sorted({n.op_type for n in proto.graph.node if n.domain.startswith("com.microsoft")})
+    if fused:
+        # An onnxruntime-optimised graph (a bundle's model.onnx): its fused contrib ops hide the layers.
+        raise ValueError(
+            f"onnxruntime-optimised graph ({', '.join(fused)}); analyse the QDQ model (a bundle's model.qdq.onnx)"
+        )
     proto = _with_batch_one(proto)
     g = proto.graph
     shapes = _shapes(proto)
