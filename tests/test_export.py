@@ -253,3 +253,15 @@ def test_inspect_points_from_the_fused_graph_to_the_qdq_model(bundle):
     assert r.exit_code == 2 and "model.qdq.onnx" in r.output
     r = runner.invoke(app, ["inspect", str(bundle / "bundle" / "model.qdq.onnx"), "--target", "zu3eg"])
     assert r.exit_code == 0, r.output
+
+
+def test_fp32_bundle_names_its_portable_model(bundle, tiny_int8, tmp_path):
+    rec = tiny_int8["recipe"]
+    r = runner.invoke(app, ["export", "--recipe", str(rec), "--out", str(tmp_path / "b32"), "--precision", "fp32"])
+    assert r.exit_code == 0, r.output
+    man = json.loads((tmp_path / "b32" / "manifest.json").read_text())
+    assert man["precision"] == "fp32" and man["graph"]["portable_model"] == "model.float.onnx"
+    assert set(man["files"]) == {"decoding.json", "model.onnx", "model.float.onnx", "preprocess.json", "run.py"}
+    p = _run_board(tmp_path / "b32", bundle / "test" / "images" / "test", tmp_path / "s.csv")
+    assert p.returncode == 0, p.stderr
+    assert len((tmp_path / "s.csv").read_text().splitlines()) == 12

@@ -1,12 +1,13 @@
 """``murso-edge export``: the folder a user copies to the board.
 
-Contents: ``model.qdq.onnx`` (the int8 QDQ artifact with pose decoding appended, so the graph maps an image to
-``position`` and ``quaternion``; standard ONNX operators, the input for TVM or another runtime), ``model.onnx`` (the
-same graph as onnxruntime fuses it, saved offline without x86-only rewrites: what ``run.py`` runs, with graph
-optimisations off, so that x86 and ARM execute the same kernels; see ``export/ort_optimize.py``),
-``preprocess.json``, ``decoding.json`` (the bins' quaternions, for runtimes that would rather decode themselves),
-``run.py`` (the torch-free board runtime) and ``manifest.json`` (sha256 of every file, the model card's metrics, the
-target profile, tool and library versions). Written to a staging folder and renamed into place.
+Contents: ``model.qdq.onnx`` (``model.float.onnx`` in an fp32 bundle; the int8 QDQ artifact with pose decoding
+appended, so the graph maps an image to ``position`` and ``quaternion``; standard ONNX operators, the input for TVM
+or another runtime), ``model.onnx`` (the same graph as onnxruntime fuses it, saved offline without x86-only
+rewrites: what ``run.py`` runs, with graph optimisations off, so that x86 and ARM execute the same kernels; see
+``export/ort_optimize.py``), ``preprocess.json``, ``decoding.json`` (the bins' quaternions, for runtimes that would
+rather decode themselves), ``run.py`` (the torch-free board runtime) and ``manifest.json`` (sha256 of every file,
+the model card's metrics, the target profile, tool and library versions). Written to a staging folder and renamed
+into place.
 """
 
 from __future__ import annotations
@@ -66,8 +67,9 @@ def export_bundle(
     set_meta(decoded, meta)
 
     with staged_dir(out) as stage:
-        save_onnx_atomic(decoded, stage / "model.qdq.onnx")
-        optimize_offline(stage / "model.qdq.onnx", stage / "model.onnx")
+        portable = "model.qdq.onnx" if precision == "int8" else "model.float.onnx"
+        save_onnx_atomic(decoded, stage / portable)
+        optimize_offline(stage / portable, stage / "model.onnx")
         pre = meta.preprocessing
         _write_json(
             stage / "preprocess.json",
@@ -109,7 +111,7 @@ def export_bundle(
                 "pre_optimized": True,
                 "optimized_by": f"onnxruntime {ort_version} (ORT_ENABLE_ALL without {', '.join(HOST_ONLY_OPTIMIZERS)})",
                 "load_with": "graph optimizations disabled (ORT_DISABLE_ALL)",
-                "portable_model": "model.qdq.onnx",
+                "portable_model": portable,
             },
             "precision": precision,
             "runtime": "run.py",
