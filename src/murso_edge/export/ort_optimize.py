@@ -33,7 +33,8 @@ from murso_edge.io import atomic_write
 HOST_ONLY_OPTIMIZERS = ("NchwcTransformer",)
 
 
-def _options(threads: int | None) -> ort.SessionOptions:
+def session_options(threads: int | None) -> ort.SessionOptions:
+    """CPU session options shared by every murso-edge onnxruntime session."""
     opts = ort.SessionOptions()
     if threads:
         opts.intra_op_num_threads = threads
@@ -67,7 +68,7 @@ def optimized_graph(src: Path | str) -> onnx.ModelProto:
     """onnxruntime's fused graph of ``src`` without x86-only rewrites, residual adds un-fused (see module doc)."""
     with tempfile.TemporaryDirectory(prefix="murso-ort-") as d:
         tmp = Path(d) / "optimized.onnx"
-        opts = _options(1)
+        opts = session_options(1)
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.optimized_model_filepath = str(tmp)
         ort.InferenceSession(
@@ -80,7 +81,7 @@ def optimized_graph(src: Path | str) -> onnx.ModelProto:
 
 def pre_optimized_session(proto: onnx.ModelProto, threads: int | None = None) -> ort.InferenceSession:
     """Run a saved optimised graph as it is: no further rewrites, so every CPU executes the same kernels."""
-    opts = _options(threads)
+    opts = session_options(threads)
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     return ort.InferenceSession(proto.SerializeToString(), opts, providers=["CPUExecutionProvider"])
 

@@ -11,7 +11,7 @@ import torch
 
 from murso_edge.errors import UserError
 from murso_edge.export.onnx_graph import get_meta
-from murso_edge.export.ort_optimize import portable_session
+from murso_edge.export.ort_optimize import portable_session, session_options
 from murso_edge.model.orientation import OrientationBins
 from murso_edge.model.ursonet import decode_orientation, decode_position
 
@@ -20,12 +20,7 @@ ort.set_default_logger_severity(3)
 
 def make_session(path: Path | str, threads: int | None = None) -> ort.InferenceSession:
     """The host's fastest session (all of onnxruntime's rewrites): used for latency figures."""
-    opts = ort.SessionOptions()
-    if threads:
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-    opts.log_severity_level = 3
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
 
 
 class OrtPosePredictor:
