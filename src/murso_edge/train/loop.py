@@ -116,6 +116,11 @@ def build_data(recipe: TrainRecipe) -> tuple[Any, Camera, Any]:
 def _make_model(recipe: TrainRecipe) -> MobileURSONet:
     m = recipe.model
     model = MobileURSONet(m.bins, m.width_mult, m.dropout, m.position_encoding)
+    if recipe.init is not None:
+        from murso_edge.train.warm_start import warm_start
+
+        warm_start(model, recipe.init.from_model, recipe.init.orientation_head)
+        return model
     # Start the position head at the typical distance, so early steps learn direction, not scale.
     with torch.no_grad():
         model.pos[0].weight.mul_(0.01)

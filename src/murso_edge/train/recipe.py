@@ -53,11 +53,25 @@ class OptimSection(_Strict):
     grad_clip: float | None = 5.0
 
 
+class InitSection(_Strict):
+    """Warm start from a released model: its backbone and position head are copied.
+
+    ``orientation_head``: ``copy`` needs the same bins; ``nearest_bins`` builds a head for a different bin count
+    by copying, for every new bin, the row of the source bin nearest to it on SO(3) (so the new head starts with the
+    source model's orientation distribution spread over the finer bins, instead of from noise); ``new`` starts the
+    orientation head from scratch.
+    """
+
+    from_model: str
+    orientation_head: Literal["copy", "nearest_bins", "new"] = "nearest_bins"
+
+
 class TrainRecipe(_Strict):
     name: str = "float"
     seed: int = 0
     out_dir: str = "runs/float"
     model: ModelSection = ModelSection()
+    init: InitSection | None = None
     data: DataSection = DataSection()
     optim: OptimSection = OptimSection()
     batch_size: int = Field(32, ge=1)
