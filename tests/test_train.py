@@ -1,5 +1,6 @@
 """Training: a resumed run gives the same weights as an uninterrupted one; the schedule is a pure function."""
 
+import numpy as np
 import torch
 
 from murso_edge.model.checkpoint import load_checkpoint
@@ -76,3 +77,37 @@ def test_trains_on_a_speed_folder(tmp_path):
     out = train(r)
     m, meta = load_checkpoint(out)
     assert meta.training["images_seen"] == 8 and meta.preprocessing.input_width == 64
+
+
+def test_finetune_a_released_model_and_resume_bit_for_bit(tmp_path, tiny_checkpoint):
+    """init.from_model + orientation_head copy fine-tunes a released model; stopping and resuming gives the same
+    weights as an uninterrupted run, and the start really is the released model (its weights moved, not reset)."""
+    init = {"from_model": str(tiny_checkpoint), "orientation_head": "copy"}
+    full = train(_recipe(tmp_path / "a", init=init))
+    train(_recipe(tmp_path / "b", init=init), max_images=8)
+    resumed = train(_recipe(tmp_path / "b", init=init), resume=True)
+    ma, _ = load_checkpoint(full)
+    mb, _ = load_checkpoint(resumed)
+    assert all(torch.equal(a, b) for a, b in zip(ma.state_dict().values(), mb.state_dict().values()))
+    src, _ = load_checkpoint(tiny_checkpoint)
+    # BatchNorm running means move a little from the released values; a fresh init would have zeros there
+    d = (ma.features[1].conv[0][1].running_mean - src.features[1].conv[0][1].running_mean).abs().max()
+    assert 0 < d < 1.0
+
+
+def test_warm_start_nearest_bins_keeps_the_decoded_orientation():
+    """An 8-bin distribution spread over 16 bins by nearest-bin row copy decodes within a few degrees of the 8-bin
+    decoding (peaked distributions around random rotations), and never onto a redundant source bin."""
+    from murso_edge.model.orientation import OrientationBins, decode_soft
+    from murso_edge.train.warm_start import nearest_bin_rows
+
+    a, b = OrientationBins(8), OrientationBins(16)
+    rows = nearest_bin_rows(a, b)
+    assert rows.shape == (4096,) and not a.redundant[rows].any()
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(64, 4, generator=g, dtype=torch.float64)
+    q = q / q.norm(dim=1, keepdim=True)
+    logits8 = 20 * (q @ torch.from_numpy(a.quaternions).T) ** 2
+    q8, q16 = decode_soft(logits8, a), decode_soft(logits8[:, torch.from_numpy(rows)], b)
+    ang = 2 * np.degrees(np.arccos(np.clip((q8 * q16).sum(1).abs().numpy(), 0, 1)))
+    assert ang.max() < 10.0  # the 8-bin grid spacing is 51.4 deg

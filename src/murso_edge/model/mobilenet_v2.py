@@ -68,10 +68,14 @@ class InvertedResidual(nn.Module):
         return self.conv(x)
 
 
-def build_features(width_mult: float = 1.0) -> tuple[nn.Sequential, int]:
-    """Return torchvision's ``features`` Sequential (19 entries) and its output channel count."""
+def build_features(width_mult: float = 1.0, last_channels: int | None = None) -> tuple[nn.Sequential, int]:
+    """Return torchvision's ``features`` Sequential (19 entries) and its output channel count.
+
+    ``last_channels`` overrides the width of the final 1x1 convolution (1280 at width 1.0): a model whose head
+    inputs were pruned keeps only that many channels there.
+    """
     in_ch = _make_divisible(32 * width_mult)
-    last = _make_divisible(LAST_CHANNELS * max(1.0, width_mult))
+    last = last_channels or _make_divisible(LAST_CHANNELS * max(1.0, width_mult))
     layers: list[nn.Module] = [ConvBNReLU(3, in_ch, stride=2)]
     for t, c, n, s in INVERTED_RESIDUAL_SETTING:
         out_ch = _make_divisible(c * width_mult)

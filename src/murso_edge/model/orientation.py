@@ -1,6 +1,6 @@
 """Orientation encoding of Mobile-URSONet: Euler-angle bins, soft targets and Markley averaging.
 
-Follows ../shared/reference/orientation-encoding.md (URSONet / Mobile-URSONet):
+Follows docs/orientation-encoding.md (URSONet / Mobile-URSONet; the paper's section on soft classification):
 - ``N`` bins per Euler dimension, end points included, cartesian product (yaw, pitch, roll) with roll fastest;
 - each bin a scalar-first Hamilton quaternion, intrinsic Z-Y-X;
 - redundant bins (yaw/roll == max, gimbal-locked pitch) get a zero soft target;
@@ -36,17 +36,27 @@ def euler_zyx_to_quat(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> n
 
 @dataclass(frozen=True)
 class OrientationBins:
-    """The ``bins^3`` orientation classes of one soft-classification head."""
+    """The orientation classes of one soft-classification head: the ``n^3`` grid, or the ``kept`` part of it.
+
+    ``kept`` (indices into the full grid, ascending) describes a head whose output rows were pruned: every property
+    (Euler angles, quaternions, redundancy, outer products, soft targets) then covers the kept bins only, in the
+    order of the head's outputs, so decoding needs no other change.
+    """
 
     n: int
+    kept: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.n < 2:
             raise ValueError(f"bins must be >= 2, got {self.n}")
+        if self.kept is not None:
+            k = np.asarray(self.kept)
+            if k.size == 0 or (k < 0).any() or (k >= self.n**3).any() or (np.diff(k) <= 0).any():
+                raise ValueError(f"kept bins must be ascending, unique indices in [0, {self.n**3})")
 
     @cached_property
-    def euler_deg(self) -> np.ndarray:
-        """(n^3, 3) yaw, pitch, roll of each bin in degrees, roll varying fastest."""
+    def grid_euler_deg(self) -> np.ndarray:
+        """(n^3, 3) yaw, pitch, roll of every grid bin in degrees, roll varying fastest."""
         yaw = np.linspace(-180.0, 180.0, self.n)
         pitch = np.linspace(-90.0, 90.0, self.n)
         roll = np.linspace(-180.0, 180.0, self.n)
@@ -54,8 +64,18 @@ class OrientationBins:
         return grid.reshape(-1, 3)
 
     @cached_property
+    def indices(self) -> np.ndarray:
+        """Grid index of each head output."""
+        return np.arange(self.n**3) if self.kept is None else np.asarray(self.kept, dtype=np.int64)
+
+    @cached_property
+    def euler_deg(self) -> np.ndarray:
+        """(K, 3) yaw, pitch, roll of each head output's bin in degrees."""
+        return self.grid_euler_deg[self.indices]
+
+    @cached_property
     def quaternions(self) -> np.ndarray:
-        """(n^3, 4) unit quaternions h_i of the bins."""
+        """(K, 4) unit quaternions h_i of the head's bins."""
         e = np.deg2rad(self.euler_deg)
         return euler_zyx_to_quat(e[:, 0], e[:, 1], e[:, 2])
 
@@ -71,15 +91,15 @@ class OrientationBins:
 
     @property
     def count(self) -> int:
-        return self.n**3
+        return int(self.indices.size)
 
     def outer_products(self) -> torch.Tensor:
-        """(n^3, 16) flattened h_i h_i^T, so decoding a batch is one matmul."""
+        """(K, 16) flattened h_i h_i^T, so decoding a batch is one matmul."""
         h = torch.from_numpy(self.quaternions).double()
         return (h[:, :, None] * h[:, None, :]).reshape(-1, 16)
 
     def soft_targets(self, q: np.ndarray | torch.Tensor, smoothing: float = SMOOTHING_FACTOR) -> torch.Tensor:
-        """(B, n^3) soft target distributions for labels ``q`` of shape (B, 4); rows sum to 1."""
+        """(B, K) soft target distributions for labels ``q`` of shape (B, 4); rows sum to 1."""
         q_t = torch.as_tensor(np.asarray(q), dtype=torch.float64).reshape(-1, 4)
         q_t = q_t / q_t.norm(dim=1, keepdim=True)
         h = torch.from_numpy(self.quaternions)
@@ -94,7 +114,8 @@ def soft_targets_torch(
     theta = 2.0 * torch.arccos(dots)
     sigma2 = (smoothing / n) ** 2 / 12.0
     k = torch.exp(-((theta / torch.pi) ** 2) / (2.0 * sigma2)) * (~redundant.to(q.device)).to(q.dtype)
-    return k / k.sum(dim=1, keepdim=True)
+    # clamp: with pruned bins a label far from every kept bin could underflow to an all-zero row
+    return k / k.sum(dim=1, keepdim=True).clamp_min(torch.finfo(k.dtype).tiny)
 
 
 def average_quaternions(weights: torch.Tensor, outer: torch.Tensor) -> torch.Tensor:
@@ -111,7 +132,7 @@ def average_quaternions(weights: torch.Tensor, outer: torch.Tensor) -> torch.Ten
 
 
 def decode_soft(logits: torch.Tensor, bins: OrientationBins) -> torch.Tensor:
-    """Quaternions (B, 4) from soft-classification logits (B, n^3): softmax then Markley averaging."""
+    """Quaternions (B, 4) from soft-classification logits (B, K): softmax then Markley averaging."""
     return average_quaternions(torch.softmax(logits.double(), dim=1), bins.outer_products())
 
 

@@ -31,10 +31,30 @@ class ModelConfig:
     width_mult: float = 1.0
     dropout: float = 0.2
     position_encoding: PositionEncoding = "xyz"
+    # The head as it is after pruning (None: unpruned). ``num_features``: channels of the backbone's last 1x1 conv,
+    # i.e. the heads' input width (1280 at width 1.0). ``kept_bins``: the orientation outputs' indices into the
+    # bins^3 grid. ``ori_rank``: a low-rank orientation head Linear(F, r, no bias) -> Linear(r, K).
+    num_features: int | None = None
+    kept_bins: tuple[int, ...] | None = None
+    ori_rank: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.kept_bins is not None:
+            object.__setattr__(self, "kept_bins", tuple(int(i) for i in self.kept_bins))
 
     @property
     def ori_outputs(self) -> int:
-        return 4 if self.bins is None else self.bins**3
+        if self.bins is None:
+            return 4
+        return self.bins**3 if self.kept_bins is None else len(self.kept_bins)
+
+    def orientation_bins(self) -> OrientationBins | None:
+        """The head's bins (kept ones only), or None for the regression variant."""
+        return None if self.bins is None else OrientationBins(self.bins, self.kept_bins)
+
+    @property
+    def pruned(self) -> bool:
+        return self.num_features is not None or self.kept_bins is not None or self.ori_rank is not None
 
 
 # The paper's variants (Table "Effect of the number of bins"), as data.
@@ -61,18 +81,44 @@ class MobileURSONet(nn.Module):
         width_mult: float = 1.0,
         dropout: float = 0.2,
         position_encoding: PositionEncoding = "xyz",
+        *,
+        num_features: int | None = None,
+        kept_bins: tuple[int, ...] | None = None,
+        ori_rank: int | None = None,
     ) -> None:
         super().__init__()
-        self.config = ModelConfig(bins, width_mult, dropout, position_encoding)
-        self.features, n_feat = build_features(width_mult)
+        self.config = ModelConfig(bins, width_mult, dropout, position_encoding, num_features, kept_bins, ori_rank)
+        if kept_bins is not None and bins is None:
+            raise ValueError("kept_bins needs a soft-classification model (bins)")
+        self.features, n_feat = build_features(width_mult, num_features)
         self.num_features = n_feat
         self.pos = nn.Sequential(nn.Linear(n_feat, 3))
-        self.ori = nn.Sequential(nn.Dropout(dropout), nn.Linear(n_feat, self.config.ori_outputs))
-        self.bins = OrientationBins(bins) if bins is not None else None
+        k = self.config.ori_outputs
+        if ori_rank is None:
+            self.ori = nn.Sequential(nn.Dropout(dropout), nn.Linear(n_feat, k))
+        else:
+            self.ori = nn.Sequential(
+                nn.Dropout(dropout), nn.Linear(n_feat, ori_rank, bias=False), nn.Linear(ori_rank, k)
+            )
+        self.bins = self.config.orientation_bins()
 
     @classmethod
     def from_config(cls, cfg: ModelConfig) -> MobileURSONet:
-        return cls(cfg.bins, cfg.width_mult, cfg.dropout, cfg.position_encoding)
+        return cls(
+            cfg.bins,
+            cfg.width_mult,
+            cfg.dropout,
+            cfg.position_encoding,
+            num_features=cfg.num_features,
+            kept_bins=cfg.kept_bins,
+            ori_rank=cfg.ori_rank,
+        )
+
+    def set_config(self, cfg: ModelConfig) -> None:
+        """Record a new head description after an in-place structural change (pruning), keeping ``bins`` in step."""
+        self.config = cfg
+        self.bins = cfg.orientation_bins()
+        self.num_features = self.pos[0].in_features
 
     def forward_features(self, x: torch.Tensor) -> torch.Tensor:
         """Backbone and global average pool: (B, 1280) features, the input of both branches."""

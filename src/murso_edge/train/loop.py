@@ -12,14 +12,12 @@ import csv
 import json
 import math
 import os
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
-from tqdm import tqdm
+from torch.utils.data import Dataset
 
 from murso_edge.data.augment import augment
 from murso_edge.data.geometry import Camera
@@ -36,7 +34,7 @@ from murso_edge.model.checkpoint import (
     save_checkpoint,
 )
 from murso_edge.model.ursonet import MobileURSONet, encode_position
-from murso_edge.train.losses import orientation_loss, position_loss
+from murso_edge.train.engine import FitHooks, FitState, fit, make_optimizer
 from murso_edge.train.recipe import TrainRecipe
 
 
@@ -115,18 +113,31 @@ def build_data(recipe: TrainRecipe) -> tuple[Any, Camera, Any]:
 
 def _make_model(recipe: TrainRecipe) -> MobileURSONet:
     m = recipe.model
-    model = MobileURSONet(m.bins, m.width_mult, m.dropout, m.position_encoding)
     if recipe.init is not None:
         from murso_edge.train.warm_start import warm_start
 
-        warm_start(model, recipe.init.from_model, recipe.init.orientation_head)
-        return model
+        return warm_start(recipe.init.from_model, recipe.init.orientation_head, m)
+    model = MobileURSONet(m.bins, m.width_mult, m.dropout, m.position_encoding)
     # Start the position head at the typical distance, so early steps learn direction, not scale.
     with torch.no_grad():
         model.pos[0].weight.mul_(0.01)
         prior = torch.tensor([[0.0, 0.0, recipe.data.scene.distance_median]])
         model.pos[0].bias.copy_(encode_position(prior, m.position_encoding)[0])
     return model
+
+
+def load_train_state(src: Path) -> dict[str, Any]:
+    """Read a resumable state (untrusted input): one-line errors for a missing, partial or foreign file."""
+    if not src.is_file():
+        raise UserError(f"{src}: no checkpoint to resume from")
+    try:
+        ck = torch.load(src, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - a partial file or a pickle payload is the user's input problem
+        raise UserError(f"{src}: not a readable training checkpoint ({type(exc).__name__})") from None
+    ts = ck.get("train_state") if isinstance(ck, dict) else None
+    if not isinstance(ts, dict) or not all(k in ts for k in ("optimizer", "torch_rng", "images_seen", "log", "wall_s")):
+        raise UserError(f"{src}: field 'train_state': missing or incomplete (not a resumable training checkpoint)")
+    return ck
 
 
 def train(
@@ -152,107 +163,65 @@ def train(
     model = _make_model(recipe).to(device)
     mem = torch.channels_last if recipe.channels_last else torch.contiguous_format
     model = model.to(memory_format=mem)
-    params_decay = [p for n, p in model.named_parameters() if p.ndim > 1]
-    params_no = [p for n, p in model.named_parameters() if p.ndim <= 1]
-    groups = [
-        {"params": params_decay, "weight_decay": recipe.optim.weight_decay},
-        {"params": params_no, "weight_decay": 0.0},
-    ]
-    if recipe.optim.name == "sgd":
-        opt: torch.optim.Optimizer = torch.optim.SGD(groups, lr=recipe.optim.lr, momentum=recipe.optim.momentum)
-    else:
-        opt = torch.optim.AdamW(groups, lr=recipe.optim.lr)
+    o = recipe.optim
+    opt = make_optimizer(model, o.name, o.lr, o.weight_decay, o.momentum)
 
-    state: dict[str, Any] = {"images_seen": 0, "log": [], "wall_s": 0.0}
+    state = FitState()
     last = out / "last.pt"
     if resume or resume_from is not None:
         src = Path(resume_from) if resume_from is not None else last
-        if not src.is_file():
-            raise UserError(f"{src}: no checkpoint to resume from")
-        ck = torch.load(src, map_location="cpu", weights_only=True)
-        if not isinstance(ck, dict) or "train_state" not in ck:
-            raise UserError(f"{src}: not a resumable training checkpoint (no train_state)")
-        model.load_state_dict(ck["state_dict"])
-        opt.load_state_dict(ck["train_state"]["optimizer"])
+        ck = load_train_state(src)
+        try:
+            model.load_state_dict(ck["state_dict"])
+            opt.load_state_dict(ck["train_state"]["optimizer"])
+        except (RuntimeError, ValueError, KeyError, TypeError) as exc:
+            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise UserError(f"{src}: does not fit this recipe's model: {first}") from None
         torch.set_rng_state(ck["train_state"]["torch_rng"])
-        state = {k: ck["train_state"][k] for k in ("images_seen", "log", "wall_s")}
+        state = FitState(**{k: ck["train_state"][k] for k in ("images_seen", "log", "wall_s")})
 
-    h_bins = torch.from_numpy(model.bins.quaternions).float().to(device) if model.bins is not None else None
     meta = CheckpointMeta(model=model.config, preprocessing=pre, training={})
-    stop_at = min(recipe.total_images, max_images or recipe.total_images)
-    start = state["images_seen"]
-    bsz = recipe.batch_size
-    n_steps = (stop_at - start) // bsz
-    loader = DataLoader(
-        TrainStream(recipe, pre, train_base, cam),
-        batch_size=bsz,
-        sampler=range(start, start + n_steps * bsz),
-        num_workers=recipe.data.workers,
-        worker_init_fn=_worker_init if recipe.data.workers else None,
-        prefetch_factor=4 if recipe.data.workers else None,
-        persistent_workers=False,
-        # A private generator: the loader draws a base seed when iterated, which must not advance the global RNG
-        # (dropout's), or a resumed run would diverge from an uninterrupted one.
-        generator=torch.Generator().manual_seed(recipe.seed),
-    )
 
-    def checkpoint(path: Path) -> None:
-        meta.training = _training_meta(recipe, state)
+    def checkpoint(st: FitState) -> None:
+        meta.training = _training_meta(recipe, st)
         ck = checkpoint_dict(model, meta)
-        ck["train_state"] = {
-            "optimizer": opt.state_dict(),
-            "torch_rng": torch.get_rng_state(),
-            **{k: state[k] for k in ("images_seen", "log", "wall_s")},
-        }
-        atomic_torch_save(ck, path)
+        ck["train_state"] = {"optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(), **st.as_dict()}
+        atomic_torch_save(ck, last)
 
-    run_loss = {"ori": 0.0, "pos": 0.0, "n": 0}
-    t0 = time.time()
-    wall0 = state["wall_s"]
-    bar = tqdm(total=stop_at, initial=start, unit="img", desc="train", mininterval=30 if not _tty() else 0.5)
-    model.train()
-    for x, q, t in loader:
-        x, q, t = x.to(device, memory_format=mem), q.to(device), t.to(device)
-        lr = lr_at(recipe, state["images_seen"])
-        for g in opt.param_groups:
-            g["lr"] = lr
-        pos_out, ori_out = model(x)
-        l_pos = position_loss(pos_out, t, recipe.model.position_encoding)
-        l_ori = orientation_loss(ori_out, q, t, model, h_bins)
-        loss = recipe.beta * l_ori + l_pos
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if recipe.optim.grad_clip:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), recipe.optim.grad_clip)
-        opt.step()
-        before = state["images_seen"]
-        state["images_seen"] += bsz
-        state["wall_s"] = wall0 + time.time() - t0
-        run_loss["ori"] += l_ori.item() * bsz
-        run_loss["pos"] += l_pos.item() * bsz
-        run_loss["n"] += bsz
-        bar.update(bsz)
-        seen = state["images_seen"]
-        if _crossed(before, seen, recipe.val_every_images) or seen >= recipe.total_images:
-            row = _validate(model, val_data, pre, device, recipe, state, run_loss, lr)
-            state["log"].append(row)
-            run_loss = {"ori": 0.0, "pos": 0.0, "n": 0}
-            _write_log(out, state["log"])
-            bar.write(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}))
-            model.train()
-        if _crossed(before, seen, recipe.checkpoint_every_images) or seen >= stop_at:
-            checkpoint(last)
-    bar.close()
-    if state["images_seen"] >= recipe.total_images:
+    def validate(st: FitState, losses: dict[str, float], lr: float) -> dict[str, Any]:
+        return _validate(model, val_data, pre, device, recipe, st, losses, lr)
+
+    hooks = FitHooks(
+        validate=validate,
+        validate_every=recipe.val_every_images,
+        checkpoint=checkpoint,
+        checkpoint_every=recipe.checkpoint_every_images,
+        on_log=lambda log: _write_log(out, log),
+    )
+    state = fit(
+        model,
+        TrainStream(recipe, pre, train_base, cam),
+        opt,
+        lambda seen: lr_at(recipe, seen),
+        head=model.config,
+        total_images=recipe.total_images,
+        batch_size=recipe.batch_size,
+        state=state,
+        stop_at=max_images,
+        beta=recipe.beta,
+        grad_clip=o.grad_clip,
+        hooks=hooks,
+        seed=recipe.seed,
+        workers=recipe.data.workers,
+        device=device,
+        memory_format=mem,
+        worker_init=_worker_init,
+    )
+    if state.images_seen >= recipe.total_images:
         meta.training = _training_meta(recipe, state)
         save_checkpoint(model.to(memory_format=torch.contiguous_format).cpu(), meta, out / "model.pt")
         return out / "model.pt"
     return last
-
-
-def _crossed(before: int, after: int, every: int) -> bool:
-    """True when a multiple of ``every`` lies in (before, after]: periodic work keyed on images, not steps."""
-    return after // every > before // every
 
 
 def _tty() -> bool:
@@ -261,19 +230,18 @@ def _tty() -> bool:
     return sys.stderr.isatty()
 
 
-def _validate(model, val_data, pre, device, recipe, state, run_loss, lr) -> dict[str, Any]:
+def _validate(model, val_data, pre, device, recipe, state: FitState, losses: dict[str, float], lr) -> dict[str, Any]:
     from murso_edge.evaluate import torch_predictor
 
     model.eval()
     res, _ = evaluate_predictor(torch_predictor(model, device), val_data, pre, batch_size=64)
-    n = max(1, run_loss["n"])
     return {
-        "images_seen": state["images_seen"],
-        "epoch": state["images_seen"] / recipe.epoch_images,
-        "wall_s": state["wall_s"],
+        "images_seen": state.images_seen,
+        "epoch": state.images_seen / recipe.epoch_images,
+        "wall_s": state.wall_s,
         "lr": lr,
-        "train_loss_ori": run_loss["ori"] / n,
-        "train_loss_pos": run_loss["pos"] / n,
+        "train_loss_ori": losses["ori"],
+        "train_loss_pos": losses["pos"],
         "val_esa": res["esa"],
         "val_e_q_deg": res["e_q_deg"],
         "val_e_q_deg_median": res["e_q_deg_median"],
@@ -293,12 +261,12 @@ def _write_log(out: Path, log: list[dict[str, Any]]) -> None:
         json.dump(log, f, indent=1)
 
 
-def _training_meta(recipe: TrainRecipe, state: dict[str, Any]) -> dict[str, Any]:
+def _training_meta(recipe: TrainRecipe, state: FitState) -> dict[str, Any]:
     return {
         "recipe": recipe.model_dump(mode="json"),
-        "images_seen": state["images_seen"],
-        "epochs": state["images_seen"] / recipe.epoch_images,
-        "wall_s": state["wall_s"],
+        "images_seen": state.images_seen,
+        "epochs": state.images_seen / recipe.epoch_images,
+        "wall_s": state.wall_s,
         "device": "cuda" if torch.cuda.is_available() and recipe.device != "cpu" else "cpu",
         "threads": torch.get_num_threads(),
         "torch": str(torch.__version__),

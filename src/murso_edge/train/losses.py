@@ -1,11 +1,13 @@
-"""Mobile-URSONet losses: soft-classification cross-entropy or regression angle loss, plus relative position."""
+"""Mobile-URSONet losses: soft-classification cross-entropy or regression angle loss, relative position, and
+distillation from a teacher over the student's kept bins."""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-from murso_edge.model.orientation import soft_targets_torch
-from murso_edge.model.ursonet import MobileURSONet, decode_position
+from murso_edge.model.orientation import OrientationBins, soft_targets_torch
+from murso_edge.model.ursonet import MobileURSONet, ModelConfig, decode_position
 
 
 def position_loss(pos_out: torch.Tensor, t: torch.Tensor, encoding: str) -> torch.Tensor:
@@ -14,14 +16,73 @@ def position_loss(pos_out: torch.Tensor, t: torch.Tensor, encoding: str) -> torc
     return ((t - t_hat).norm(dim=1) / t.norm(dim=1)).mean()
 
 
-def orientation_loss(
-    ori_out: torch.Tensor, q: torch.Tensor, t: torch.Tensor, model: MobileURSONet, h: torch.Tensor | None
+def orientation_loss_bins(
+    ori_out: torch.Tensor, q: torch.Tensor, t: torch.Tensor, bins: OrientationBins | None, h: torch.Tensor | None
 ) -> torch.Tensor:
-    """Soft classification: cross-entropy against the soft target; regression: ``arccos|<q,q_hat>| / ||t||``."""
-    if model.bins is None:
+    """Soft classification: cross-entropy against the soft target over the head's (kept) bins ``h``;
+    regression (``bins`` None): ``arccos|<q,q_hat>| / ||t||``."""
+    if bins is None:
         q_hat = ori_out / ori_out.norm(dim=1, keepdim=True).clamp_min(1e-8)
         dots = (q_hat * q).sum(dim=1).abs().clamp(max=1.0 - 1e-7)
         return (torch.arccos(dots) / t.norm(dim=1)).mean()
     assert h is not None
-    target = soft_targets_torch(q, h, model.bins.n, model.bins.redundant_mask_t)
+    target = soft_targets_torch(q, h, bins.n, bins.redundant_mask_t)
     return -(target * torch.log_softmax(ori_out.float(), dim=1)).sum(dim=1).mean()
+
+
+def orientation_loss(
+    ori_out: torch.Tensor, q: torch.Tensor, t: torch.Tensor, model: MobileURSONet, h: torch.Tensor | None
+) -> torch.Tensor:
+    """:func:`orientation_loss_bins` with the model's own bins."""
+    return orientation_loss_bins(ori_out, q, t, model.bins, h)
+
+
+def teacher_columns(student: ModelConfig, teacher: ModelConfig) -> torch.Tensor | None:
+    """Columns of the teacher's orientation output that correspond to the student's kept bins, in order.
+
+    None when both heads have the same outputs. Raises ``ValueError`` when the student keeps a bin the teacher
+    lacks, or the grids differ (distillation across bin counts is not defined here).
+    """
+    if student.bins is None or teacher.bins is None:
+        return None
+    if student.bins != teacher.bins:
+        raise ValueError(f"distillation needs the same bin grid (student {student.bins}, teacher {teacher.bins})")
+    s_idx = student.orientation_bins().indices  # type: ignore[union-attr]
+    t_idx = teacher.orientation_bins().indices  # type: ignore[union-attr]
+    if np.array_equal(s_idx, t_idx):
+        return None
+    pos = np.searchsorted(t_idx, s_idx)
+    if (pos >= t_idx.size).any() or not np.array_equal(t_idx[np.minimum(pos, t_idx.size - 1)], s_idx):
+        raise ValueError("the student keeps orientation bins the teacher does not have")
+    return torch.from_numpy(pos)
+
+
+def distillation_loss(
+    s_pos: torch.Tensor,
+    s_ori: torch.Tensor,
+    t_pos: torch.Tensor,
+    t_ori: torch.Tensor,
+    student: ModelConfig,
+    teacher: ModelConfig,
+    temperature: float = 1.0,
+    ori_weight: float = 1.0,
+    pos_weight: float = 1.0,
+    pos_loss: str = "l1",
+) -> torch.Tensor:
+    """``ori_weight * T^2 * KL(teacher || student)`` over the student's bins + ``pos_weight * |pos_s - pos_t|``."""
+    cols = teacher_columns(student, teacher)
+    if cols is not None:
+        t_ori = t_ori[:, cols.to(t_ori.device)]
+    loss = torch.zeros((), device=s_ori.device)
+    if ori_weight:
+        if student.bins is None:
+            loss = loss + ori_weight * (s_ori - t_ori).abs().mean()
+        else:
+            tt = torch.log_softmax(t_ori.float() / temperature, dim=1)
+            ss = torch.log_softmax(s_ori.float() / temperature, dim=1)
+            kl = (tt.exp() * (tt - ss)).sum(dim=1).mean()
+            loss = loss + ori_weight * temperature**2 * kl
+    if pos_weight:
+        d = s_pos - t_pos
+        loss = loss + pos_weight * (d.abs().mean() if pos_loss == "l1" else (d * d).mean())
+    return loss

@@ -1,0 +1,238 @@
+"""One training engine for float training, fine-tuning after pruning, and quantization-aware training.
+
+``fit`` runs the optimisation loop over an indexable stream of (image tensor, q, t) samples; everything that
+differs between the three uses comes in as arguments: the model (an ``nn.Module`` or a PT2E ``GraphModule`` whose
+forward returns ``(pos, ori)``), the optimiser, the learning-rate schedule (a pure function of images seen, so
+there is no scheduler state to save), callbacks (freeze BatchNorm statistics, freeze observers, ...), an optional
+teacher for distillation, and hooks for validation and checkpoints. The stream's sample ``i`` is a pure function
+of ``i``, so a run is fully described by the number of images already seen: resuming restores weights, optimiser
+state, the counter and the torch RNG and gives the same weights as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from murso_edge.model.ursonet import ModelConfig
+from murso_edge.train.losses import distillation_loss, orientation_loss_bins, position_loss
+
+
+class Callback(Protocol):
+    """Called before every optimiser step with the number of images seen before that step."""
+
+    def on_step(self, model: torch.nn.Module, images_seen: int) -> None: ...
+
+
+class DistillSettings(BaseModel):
+    """Distillation from a teacher (the unpruned / float model): KL on the orientation distribution over the
+    student's kept bins (teacher renormalised over them), L1 or L2 on the position head's raw output."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    temperature: float = Field(1.0, gt=0)
+    ori_weight: float = Field(1.0, ge=0)
+    pos_weight: float = Field(1.0, ge=0)
+    pos_loss: Literal["l1", "l2"] = "l1"
+    label_weight: float = Field(1.0, ge=0)  # weight of the ordinary (label) loss beside the distillation terms
+
+
+@dataclass
+class FitState:
+    """What a resumed run needs besides weights and optimiser state."""
+
+    images_seen: int = 0
+    log: list[dict[str, Any]] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"images_seen": self.images_seen, "log": self.log, "wall_s": self.wall_s}
+
+
+@dataclass
+class FitHooks:
+    """Periodic work keyed on images seen: ``validate`` returns a log row, ``checkpoint`` saves a resumable state."""
+
+    validate: Callable[[FitState, dict[str, float], float], dict[str, Any]] | None = None
+    validate_every: int = 0
+    checkpoint: Callable[[FitState], None] | None = None
+    checkpoint_every: int = 0
+    on_log: Callable[[list[dict[str, Any]]], None] | None = None
+
+
+def make_optimizer(
+    model: torch.nn.Module, name: str, lr: float, weight_decay: float = 0.0, momentum: float = 0.9
+) -> torch.optim.Optimizer:
+    """AdamW or SGD with weight decay on matrices/kernels only (not on biases, BatchNorm or quantizer scales)."""
+    decay = [p for p in model.parameters() if p.requires_grad and p.ndim > 1]
+    no_decay = [p for p in model.parameters() if p.requires_grad and p.ndim <= 1]
+    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    if name == "sgd":
+        return torch.optim.SGD(groups, lr=lr, momentum=momentum)
+    return torch.optim.AdamW(groups, lr=lr)
+
+
+def crossed(before: int, after: int, every: int) -> bool:
+    """True when a multiple of ``every`` lies in (before, after]: periodic work keyed on images, not steps."""
+    return every > 0 and after // every > before // every
+
+
+def fit(
+    model: torch.nn.Module,
+    data: Dataset,
+    optimizer: torch.optim.Optimizer,
+    schedule: Callable[[int], float],
+    *,
+    head: ModelConfig,
+    total_images: int,
+    batch_size: int,
+    state: FitState | None = None,
+    stop_at: int | None = None,
+    callbacks: Sequence[Callback] = (),
+    teacher: torch.nn.Module | None = None,
+    teacher_config: ModelConfig | None = None,
+    distill: DistillSettings | None = None,
+    beta: float = 1.0,
+    grad_clip: float | None = None,
+    hooks: FitHooks | None = None,
+    seed: int = 0,
+    workers: int = 0,
+    device: str = "cpu",
+    memory_format: torch.memory_format = torch.contiguous_format,
+    train_mode: Callable[[torch.nn.Module], Any] | None = None,
+    progress: str = "train",
+    worker_init: Callable[[int], None] | None = None,
+) -> FitState:
+    """Optimise ``model`` on samples ``state.images_seen .. stop_at`` of ``data``; returns the updated state.
+
+    ``total_images`` is the planned length (the last validation runs there); ``stop_at`` ends early with a
+    resumable state. ``train_mode`` puts the model in training mode (``model.train()`` by default; a PT2E
+    GraphModule needs torchao's ``move_exported_model_to_train``); hooks may switch to eval and must switch back
+    with the same function, which is passed to them via ``FitHooks`` closures.
+    """
+    state = state or FitState()
+    hooks = hooks or FitHooks()
+    train_mode = train_mode or (lambda m: m.train())
+    stop_at = min(total_images, stop_at or total_images)
+    start = state.images_seen
+    n_steps = max(0, (stop_at - start) // batch_size)
+    loader = DataLoader(
+        data,
+        batch_size=batch_size,
+        sampler=range(start, start + n_steps * batch_size),
+        num_workers=workers,
+        worker_init_fn=worker_init if workers else None,
+        prefetch_factor=4 if workers else None,
+        persistent_workers=False,
+        # A private generator: the loader draws a base seed when iterated, which must not advance the global RNG
+        # (dropout's), or a resumed run would diverge from an uninterrupted one.
+        generator=torch.Generator().manual_seed(seed),
+    )
+    bins = head.orientation_bins()
+    h_bins = torch.from_numpy(bins.quaternions).float().to(device) if bins is not None else None
+    if teacher is not None:
+        teacher.eval()
+    run_loss = {"ori": 0.0, "pos": 0.0, "distill": 0.0, "n": 0}
+    t0, wall0 = time.time(), state.wall_s
+    bar = tqdm(total=stop_at, initial=start, unit="img", desc=progress, mininterval=30 if not _tty() else 0.5)
+    train_mode(model)
+    for x, q, t in loader:
+        x, q, t = x.to(device, memory_format=memory_format), q.to(device), t.to(device)
+        lr = schedule(state.images_seen)
+        for g in optimizer.param_groups:
+            g["lr"] = lr
+        for cb in callbacks:
+            cb.on_step(model, state.images_seen)
+        pos_out, ori_out = model(x)
+        l_pos = position_loss(pos_out, t, head.position_encoding)
+        l_ori = orientation_loss_bins(ori_out, q, t, bins, h_bins)
+        loss = beta * l_ori + l_pos
+        l_dist = torch.zeros(())
+        if teacher is not None and distill is not None:
+            with torch.no_grad():
+                t_pos, t_ori = teacher(x)
+            l_dist = distillation_loss(
+                pos_out,
+                ori_out,
+                t_pos,
+                t_ori,
+                head,
+                teacher_config or head,
+                distill.temperature,
+                distill.ori_weight,
+                distill.pos_weight,
+                distill.pos_loss,
+            )
+            loss = distill.label_weight * loss + l_dist
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if grad_clip:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+        optimizer.step()
+        before = state.images_seen
+        state.images_seen += batch_size
+        state.wall_s = wall0 + time.time() - t0
+        run_loss["ori"] += l_ori.item() * batch_size
+        run_loss["pos"] += l_pos.item() * batch_size
+        run_loss["distill"] += float(l_dist.item()) * batch_size
+        run_loss["n"] += batch_size
+        bar.update(batch_size)
+        seen = state.images_seen
+        if hooks.validate is not None and (crossed(before, seen, hooks.validate_every) or seen >= total_images):
+            n = max(1, run_loss["n"])
+            means = {k: run_loss[k] / n for k in ("ori", "pos", "distill")}
+            row = hooks.validate(state, means, lr)
+            state.log.append(row)
+            run_loss = {"ori": 0.0, "pos": 0.0, "distill": 0.0, "n": 0}
+            if hooks.on_log is not None:
+                hooks.on_log(state.log)
+            bar.write(_row_text(row))
+            train_mode(model)
+        if hooks.checkpoint is not None and (crossed(before, seen, hooks.checkpoint_every) or seen >= stop_at):
+            hooks.checkpoint(state)
+    bar.close()
+    return state
+
+
+def _row_text(row: dict[str, Any]) -> str:
+    import json
+
+    return json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def _tty() -> bool:
+    import sys
+
+    return sys.stderr.isatty()
+
+
+class FreezeBatchNorm:
+    """From ``after_images`` on, BatchNorm layers use and keep their running statistics (eval mode), as is usual
+    late in fine-tuning and QAT: small batches' statistics are noisy, and the deployed graph uses fixed ones."""
+
+    def __init__(self, after_images: int) -> None:
+        self.after_images = after_images
+
+    def on_step(self, model: torch.nn.Module, images_seen: int) -> None:
+        if images_seen >= self.after_images:
+            for m in model.modules():
+                if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                    m.eval()
+
+
+class AtImages:
+    """Run ``fn(model)`` on every step from ``after_images`` on (idempotent actions such as freezing observers)."""
+
+    def __init__(self, after_images: int, fn: Callable[[torch.nn.Module], Any]) -> None:
+        self.after_images, self.fn = after_images, fn
+
+    def on_step(self, model: torch.nn.Module, images_seen: int) -> None:
+        if images_seen >= self.after_images:
+            self.fn(model)
