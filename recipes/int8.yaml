@@ -1,5 +1,6 @@
-# int8 post-training quantization of the shipped reference model, scored on the synthetic test split.
-#   murso-edge quantize --recipe recipes/int8.yaml [--set quantize.calibration.method=entropy]
+# int8 post-training quantization of the shipped reference model, scored on the synthetic test split (recipe v2).
+#   murso-edge quantize --recipe recipes/int8.yaml [--set stages.1.calibration.method=entropy]
+format_version: 2
 name: int8
 seed: 0
 model:
@@ -10,14 +11,15 @@ eval:
   split: test              # seed 3: never used in training or validation
   n: 500
 calibration: calibration/synthetic-256.yaml
-quantize:
-  weights: {dtype: int8, per_channel: true, symmetric: true}
-  activations: {dtype: uint8, symmetric: false}
-  calibration: {method: minmax}
-  equalize: {enabled: false}
-  bias_correction: false
-  # The 3-channel stem conv stays float: it sees the raw normalised image, holds 0.03 % of the weights, and its
-  # int8 kernel is slower than fp32 on x86 (profiled: 238 us vs 121 us per frame at 192x120).
-  keep_float: ["features.0.0"]
+stages:
+  - kind: fold_bn
+  - kind: ptq
+    name: int8
+    weights: {dtype: int8, per_channel: true, symmetric: true}
+    activations: {dtype: uint8, symmetric: false}
+    calibration: {method: minmax}
+    # The 3-channel stem conv stays float: it sees the raw normalised image, holds 0.03 % of the weights, and its
+    # int8 kernel is slower than fp32 on x86 (profiled: 238 us vs 121 us per frame at 192x120).
+    keep_float: ["features.0.0"]
 latency: {runs: 30, threads: 1}
 output: out/int8

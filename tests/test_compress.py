@@ -97,7 +97,8 @@ def test_bias_correction_cancels_mean_shift_of_a_linear_layer():
 
 
 def test_keep_float_patterns_resolve(tiny_checkpoint):
-    from murso_edge.compress.ptq import module_path, resolve_keep_float
+    from murso_edge.compress.ptq import resolve_keep_float
+    from murso_edge.export.artifacts import module_path
     from murso_edge.errors import UserError
     from murso_edge.export.onnx_graph import export_onnx
     from murso_edge.model.checkpoint import load_checkpoint

@@ -41,7 +41,8 @@ def test_quantize_writes_measured_report(recipe, tmp_path):
     r = _quantize(recipe)
     assert r.exit_code == 0, r.output
     out = tmp_path / "out" / "int8"
-    assert sorted(p.name for p in out.iterdir()) == ["model_fp32.onnx", "model_int8.onnx", "report.json", "report.md"]
+    visible = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    assert visible == ["model_fp32.onnx", "model_int8.onnx", "report.json", "report.md"]
     rep = json.loads((out / "report.json").read_text())
     for part in ("float", "int8"):
         assert set(rep[part]) >= {"esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images"}
@@ -55,7 +56,7 @@ def test_quantize_writes_measured_report(recipe, tmp_path):
     assert rep["files"]["model_int8.onnx"]["bytes"] < 0.45 * rep["files"]["model_fp32.onnx"]["bytes"]
     assert rep["params"]["bytes_int8"] < rep["params"]["bytes_fp32"] / 3
     assert rep["latency_ms"]["threads"] == 1 and rep["latency_ms"]["int8_ort"] > 0
-    assert "ESA degradation" in (out / "report.md").read_text()
+    assert "degradation" in (out / "report.md").read_text()
 
 
 def test_same_recipe_same_seed_same_bytes(recipe, tmp_path):
@@ -66,19 +67,66 @@ def test_same_recipe_same_seed_same_bytes(recipe, tmp_path):
     assert hashlib.sha256(a).hexdigest() == hashlib.sha256(b).hexdigest()
 
 
+def _graph(path):
+    import onnx
+
+    return onnx.load(str(path)).graph
+
+
 def test_options_cle_bias_correction_entropy_keep_float(recipe, tmp_path):
+    """Each v1 option changes the artifact the way it claims: CLE turns ReLU6 (Clip) into Relu, keep_float leaves
+    the orientation Gemm's weight in float, a clipping calibration (percentile) changes activation ranges."""
+    import numpy as np
+    from onnx import numpy_helper
+
+    assert _quantize(recipe).exit_code == 0
+    base = tmp_path / "out" / "int8" / "model_int8.onnx"
+    base_copy = tmp_path / "base_int8.onnx"
+    base_copy.write_bytes(base.read_bytes())
+    base_fp32 = tmp_path / "base_fp32.onnx"
+    base_fp32.write_bytes((base.parent / "model_fp32.onnx").read_bytes())
     r = _quantize(
         recipe,
         "quantize.equalize.enabled=true",
         "quantize.bias_correction=true",
-        "quantize.calibration.method=entropy",
         "quantize.keep_float=['ori.*']",
+        f"output={tmp_path / 'opts'}",
     )
     assert r.exit_code == 0, r.output
-    rep = json.loads((tmp_path / "out" / "int8" / "report.json").read_text())
-    assert rep["steps"]["equalize"] and rep["steps"]["bias_correction"]
-    assert rep["steps"]["depthwise_range_spread_equalized"] < rep["steps"]["depthwise_range_spread_folded"]
-    assert len(rep["steps"]["keep_float_nodes"]) == 1 and "float_prepared" in rep
+    g0, g1 = _graph(base_copy), _graph(tmp_path / "opts" / "model_int8.onnx")
+    # CLE: ReLU6 (Clip) -> ReLU in the float model the int8 one is quantized from (the quantizer then folds both
+    # activations into the output ranges, so the fp32 candidate is where it shows)
+    f0, f1 = _graph(base_fp32), _graph(tmp_path / "opts" / "model_fp32.onnx")
+    ops0, ops1 = [n.op_type for n in f0.node], [n.op_type for n in f1.node]
+    assert "Relu" not in ops0 and ops1.count("Relu") >= 30
+    assert ops1.count("Relu") + ops1.count("Clip") == ops0.count("Clip")  # every ReLU6 of a CLE pair became a ReLU
+    gemm = {n.name: n for n in g1.node if n.op_type == "Gemm"}
+    inits = {i.name: i for i in g1.initializer}
+    producers = {o: n for n in g1.node for o in n.output}
+    ori = next(n for name, n in gemm.items() if "ori" in name)
+    assert ori.input[1] in inits and inits[ori.input[1]].data_type == 1  # float weight feeds the Gemm directly
+    pos = next(n for name, n in gemm.items() if "pos" in name)
+    assert producers[pos.input[1]].op_type == "DequantizeLinear"  # the position head stays int8
+    rep = json.loads((tmp_path / "opts" / "report.json").read_text())
+    assert [s["kind"] for s in rep["stages"]] == ["fold_bn", "equalize", "bias_correction", "ptq"]
+    assert rep["stages"][1]["details"]["depthwise_range_spread"] < rep["stages"][0]["details"]["depthwise_range_spread"]
+
+    r = _quantize(
+        recipe,
+        "quantize.calibration.method=percentile",
+        "quantize.calibration.percentile=99",
+        f"output={tmp_path / 'ent'}",
+    )
+    assert r.exit_code == 0, r.output
+
+    def act_scales(g):
+        ini = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+        return sorted(
+            float(ini[n.input[1]]) for n in g.node if n.op_type == "QuantizeLinear" and ini[n.input[1]].ndim == 0
+        )
+
+    a, b = act_scales(g0), act_scales(_graph(tmp_path / "ent" / "model_int8.onnx"))
+    assert len(a) == len(b) and not np.allclose(a, b)
 
 
 def _one_line_exit_2(r):

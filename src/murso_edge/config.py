@@ -48,8 +48,22 @@ def read_yaml(path: Path | str) -> dict[str, Any]:
     return data
 
 
+def _child(node: Any, part: str, key: str, source: str, create: bool) -> Any:
+    """One step of a ``--set`` path: a mapping key, or a list index (``stages.1.name``)."""
+    if isinstance(node, list):
+        if not part.isdigit() or int(part) >= len(node):
+            raise UserError(f"{source}: field '{key}': {part!r} is not an index of a {len(node)}-item list")
+        return node[int(part)]
+    if not isinstance(node, dict):
+        raise UserError(f"{source}: field '{key}': cannot set inside a non-mapping value")
+    child = node.get(part)
+    if child is None and create:
+        child = node[part] = {}
+    return child
+
+
 def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> dict[str, Any]:
-    """Apply ``a.b.c=value`` overrides (value parsed as YAML) to a nested dict, in place."""
+    """Apply ``a.b.c=value`` overrides (value parsed as YAML) to a nested dict, in place; list items by index."""
     for item in overrides:
         if "=" not in item:
             raise UserError(f"--set {item!r}: expected FIELD.PATH=VALUE")
@@ -57,15 +71,22 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> 
         parts = [k for k in key.strip().split(".") if k]
         if not parts:
             raise UserError(f"--set {item!r}: empty field path")
-        node = data
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            raise UserError(f"--set {item!r}: the value is not valid YAML") from None
+        node: Any = data
         for part in parts[:-1]:
-            child = node.get(part)
-            if child is None:
-                child = node[part] = {}
-            if not isinstance(child, dict):
-                raise UserError(f"{source}: field '{key}': cannot set inside a non-mapping value")
-            node = child
-        node[parts[-1]] = yaml.safe_load(raw)
+            node = _child(node, part, key, source, create=True)
+        last = parts[-1]
+        if isinstance(node, list):
+            if not last.isdigit() or int(last) >= len(node):
+                raise UserError(f"{source}: field '{key}': {last!r} is not an index of a {len(node)}-item list")
+            node[int(last)] = value
+        elif isinstance(node, dict):
+            node[last] = value
+        else:
+            raise UserError(f"{source}: field '{key}': cannot set inside a non-mapping value")
     return data
 
 

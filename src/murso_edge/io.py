@@ -1,20 +1,194 @@
-"""Atomic file and folder writes: a reader (or a crash) never sees half an artifact.
+"""Writes that cannot lose data: atomic files, atomically published output folders, and input protection.
 
-Everything murso-edge writes goes through these two helpers: a file is written to a temporary name in its own
-folder and renamed over the target; an output folder is filled under a hidden staging name and renamed into place
-at the end, and removed if anything fails. (The board runtime, ``runtime/board.py``, carries its own copy of the
-file helper because it must not import the toolkit.)
+``atomic_write(path)``
+    writes to ``.NAME.PID-RANDOM.murso-tmp`` beside the target and renames it over the target. A temp file left by
+    a killed process (SIGKILL, power loss) is removed by the next write into the same folder once its owner is gone
+    (the PID in the name is not running, or is running but started after the file was written: a reused PID).
+
+``staged_dir(out, inputs)``
+    yields an empty staging folder; when the block succeeds it becomes ``out`` with **one** atomic operation. ``out``
+    is a symbolic link to a complete version inside the hidden sibling ``.NAME.murso-edge/`` (``v-<ns>-<pid>/``),
+    and publishing replaces that link with ``os.replace`` of a new link, so a SIGKILL at any instant leaves either the
+    complete previous output or the complete new one, never neither. The sibling holds a lock file
+    (``fcntl.flock``: a second concurrent writer fails at once with "another murso-edge run is writing OUT"), the
+    current version and its listing; anything else found there (staging folders and old versions of killed runs)
+    is removed by the next run, under the lock.
+
+    It refuses (``UserError``, one line, exit 2) an ``out`` that is an existing file, a symbolic link it did not
+    make, a non-empty folder it did not write, a folder of its own to which someone added files, an output of
+    another kind (a bundle over a quantize output), and an ``out`` that is, contains or lies inside one of
+    ``inputs`` (or of the paths noted with :func:`note_input` during the command). A plain folder written by an
+    older murso-edge (it holds ``report.json``, a bundle ``manifest.json`` or ``gate.json``) is migrated: swapped
+    for the link in one ``renameat2(RENAME_EXCHANGE)`` where the kernel has it, else moved with a journal that the
+    next run completes.
+
+Every path the user names as an input can be noted with :func:`note_input` inside :func:`input_scope` (the CLI opens
+one per command), so that no output of that command can replace it. (The board runtime, ``runtime/board.py``,
+carries its own copy of the file helper because it must not import the toolkit.)
 """
 
 from __future__ import annotations
 
 import contextlib
+import contextvars
+import ctypes
+import ctypes.util
+import errno
+import fcntl
+import json
 import os
+import re
+import secrets
 import shutil
-import tempfile
-from collections.abc import Iterator
+import signal
+import time
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
+
+from murso_edge.errors import UserError
+
+TMP_SUFFIX = ".murso-tmp"
+STATE_SUFFIX = ".murso-edge"
+OUTPUT_FORMAT = "murso-edge-output"
+LEGACY_TMP_MAX_AGE_S = 3600.0  # temp files of the previous naming carry no PID: removed once surely abandoned
+_TMP_RE = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)-[0-9a-f]+" + re.escape(TMP_SUFFIX) + r"$")
+_VERSION_RE = re.compile(r"^v-\d+-\d+$")
+# artifact names an older murso-edge wrote into a plain output folder (quantize, export, gate)
+LEGACY_ARTIFACTS = frozenset(
+    {
+        "report.json",
+        "report.md",
+        "model_fp32.onnx",
+        "model_int8.onnx",
+        ".prepared_fp32.onnx",
+        "manifest.json",
+        "model.onnx",
+        "model.qdq.onnx",
+        "model.float.onnx",
+        "preprocess.json",
+        "decoding.json",
+        "run.py",
+        "gate.json",
+        "gate.md",
+        "junit.xml",
+    }
+)
+LEGACY_MARKER = ".murso-edge-output"
+
+_INPUTS: contextvars.ContextVar[list[Path] | None] = contextvars.ContextVar("murso_edge_inputs", default=None)
+
+
+# --------------------------------------------------------------------------------------------------- inputs
+
+
+@contextlib.contextmanager
+def input_scope() -> Iterator[None]:
+    """Collect the inputs of one command (see :func:`note_input`); outside a scope nothing is recorded."""
+    token = _INPUTS.set([])
+    try:
+        yield
+    finally:
+        _INPUTS.reset(token)
+
+
+def note_input(*paths: Path | str | None) -> None:
+    """Record paths this command reads, so that no output of the same command may replace or contain them."""
+    noted = _INPUTS.get()
+    if noted is None:
+        return
+    for p in paths:
+        if p is not None and str(p) and os.path.lexists(p):
+            noted.append(Path(p))
+
+
+def noted_inputs() -> tuple[Path, ...]:
+    return tuple(_INPUTS.get() or ())
+
+
+def _forms(p: Path) -> tuple[Path, Path]:
+    """The lexical absolute path and the fully resolved one: an overlap through a symlink is an overlap too."""
+    return Path(os.path.abspath(p)), Path(os.path.realpath(p))
+
+
+def _within(child: Path, parent: Path) -> bool:
+    return child != parent and parent in child.parents
+
+
+def check_not_input(out: Path | str, inputs: Iterable[Path | str] = (), folder: bool = True) -> None:
+    """Refuse an output path that is one of ``inputs`` (or a noted input), contains one, or lies inside one.
+
+    For a file output (``folder=False``) only equality counts: a report may be written next to its data.
+    """
+    out = Path(out)
+    for inp in (*(Path(i) for i in inputs), *noted_inputs()):
+        for o, i in zip(_forms(out), _forms(inp)):
+            if o == i:
+                how = "is"
+            elif folder and _within(i, o):
+                how = "contains"
+            elif folder and _within(o, i) and os.path.isdir(i):
+                how = "lies inside"
+            else:
+                continue
+            raise UserError(f"{out}: the output {how} the input {inp}; refusing to write there (choose another path)")
+
+
+def guard_output_file(path: Path | str, inputs: Iterable[Path | str] = ()) -> Path:
+    """Check a file output before any work: not an input, not a folder, not inside a file. Returns it as a Path."""
+    path = Path(path)
+    check_not_input(path, inputs, folder=False)
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder; give a file name for this output")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UserError(f"{path}: {parent} is a file, not a folder")
+            break
+    return path
+
+
+# --------------------------------------------------------------------------------------------------- processes
+
+
+def _boot_time() -> float | None:
+    try:
+        for line in Path("/proc/stat").read_text().splitlines():
+            if line.startswith("btime "):
+                return float(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
+def _process_start(pid: int) -> float | None:
+    """Start time (epoch seconds) of a running process, from /proc; None where /proc cannot tell."""
+    boot = _boot_time()
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat.rsplit(")", 1)[-1].split()
+    if boot is None or len(fields) < 20:
+        return None
+    return boot + int(fields[19]) / os.sysconf("SC_CLK_TCK")
+
+
+def owner_alive(pid: int, since: float) -> bool:
+    """Whether process ``pid`` exists and is the one that made a file at time ``since`` (not a reused PID)."""
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # someone else's live process
+    start = _process_start(pid)
+    return start is None or start <= since + 2.0
+
+
+# --------------------------------------------------------------------------------------------------- files
 
 
 def _umask() -> int:
@@ -23,37 +197,433 @@ def _umask() -> int:
     return mask
 
 
+def _tmp_name(target: str) -> str:
+    return f".{target}.{os.getpid()}-{secrets.token_hex(4)}{TMP_SUFFIX}"
+
+
+def sweep_stale_tmp(folder: Path | str) -> list[Path]:
+    """Remove temp files of killed writers in ``folder`` (ours by name, owner gone); returns what was removed."""
+    folder = Path(folder)
+    removed: list[Path] = []
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return removed
+    now = time.time()
+    for e in entries:
+        m = _TMP_RE.match(e.name)
+        legacy = _LEGACY_TMP_RE.match(e.name)
+        try:
+            st = e.stat(follow_symlinks=False)
+        except OSError:
+            continue
+        stale = (m is not None and not owner_alive(int(m["pid"]), st.st_mtime)) or (
+            legacy is not None and (folder / legacy[1]).exists() and now - st.st_mtime > LEGACY_TMP_MAX_AGE_S
+        )
+        if stale and e.is_file(follow_symlinks=False):
+            with contextlib.suppress(OSError):
+                os.unlink(e.path)
+                removed.append(Path(e.path))
+    return removed
+
+
+def _reraise_naming(exc: OSError, path: Path) -> None:
+    """Re-raise an OS error, naming ``path`` when it named nothing (ENOSPC on write names no file)."""
+    if exc.filename is not None or exc.errno is None:
+        raise exc
+    raise type(exc)(exc.errno, exc.strerror or str(exc), str(path)) from exc
+
+
 @contextlib.contextmanager
-def atomic_write(path: Path | str, mode: str = "w", **kwargs) -> Iterator[IO]:
-    """Open a temporary file beside ``path``; on success it replaces ``path``, on error it is deleted."""
+def atomic_write(path: Path | str, mode: str = "w", **kwargs: Any) -> Iterator[IO]:
+    """Open a temporary file beside ``path``; on success it replaces ``path``, on any error or signal it is deleted."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    sweep_stale_tmp(path.parent)
+    tmp = path.parent / _tmp_name(path.name)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666 & ~_umask())
     try:
         with os.fdopen(fd, mode, **kwargs) as f:
             yield f
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would make artifacts unreadable to other users
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        _reraise_naming(exc, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
+
+
+# --------------------------------------------------------------------------------------------------- folders
+
+
+def state_dir(out: Path | str) -> Path:
+    """The hidden sibling that holds ``out``'s versions and lock."""
+    out = Path(out)
+    return out.parent / f".{out.name}{STATE_SUFFIX}"
+
+
+def current_version(out: Path | str) -> Path | None:
+    """The version folder ``out`` points at, if ``out`` is a murso-edge output link; else None."""
+    out = Path(out)
+    if not out.is_symlink():
+        return None
+    target = os.readlink(out)
+    state = state_dir(out)
+    parts = Path(target).parts
+    if len(parts) != 2 or parts[0] != state.name or not _VERSION_RE.match(parts[1]):
+        return None
+    version = state / parts[1]
+    return version if version.is_dir() else None
+
+
+def _listing(root: Path) -> list[str]:
+    """Every path under ``root`` (relative, folders with a trailing '/'), without following links."""
+    out = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        rel = Path(dirpath).relative_to(root)
+        out.extend(f"{(rel / d).as_posix()}/" for d in dirnames)
+        out.extend((rel / f).as_posix() for f in filenames)
+    return sorted(out)
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def kind_of(folder: Path) -> str | None:
+    """What a plain folder of murso-edge artifacts is, from its content: quantize, bundle or gate; else None.
+
+    (A data set is never recognised from its content: a SPEED download looks like one. Only the listing recorded
+    at publish time makes a folder murso-edge's.)
+    """
+    if (folder / LEGACY_MARKER).is_file():
+        marker = _read_json(folder / LEGACY_MARKER)
+        if isinstance(marker, dict) and isinstance(marker.get("kind"), str):
+            return marker["kind"]
+    report = _read_json(folder / "report.json") if (folder / "report.json").is_file() else None
+    if isinstance(report, dict) and (report.get("format") == "murso-edge-report" or {"recipe", "files"} <= set(report)):
+        return "quantize"
+    manifest = _read_json(folder / "manifest.json") if (folder / "manifest.json").is_file() else None
+    if isinstance(manifest, dict) and manifest.get("format") == "murso-edge-bundle":
+        return "bundle"
+    if (folder / "gate.json").is_file() and isinstance(_read_json(folder / "gate.json"), dict):
+        return "gate"
+    return None
+
+
+def _legacy_known(folder: Path) -> set[str]:
+    known = set(LEGACY_ARTIFACTS) | {LEGACY_MARKER}
+    for name in ("report.json", "manifest.json"):
+        doc = _read_json(folder / name) if (folder / name).is_file() else None
+        if isinstance(doc, dict) and isinstance(doc.get("files"), dict):
+            known |= {str(k) for k in doc["files"]}
+    return known
+
+
+_LEGACY_TMP_RE = re.compile(r"^\.(?P<name>.+)\.[A-Za-z0-9_]{8}\.tmp$")
+
+
+def _is_own_entry(entry: Path) -> bool:
+    """Entries that are murso-edge's bookkeeping or a nested output it writes into another (the gate's folder).
+
+    Links and state folders of nested staged outputs, temp files (current and previous naming) and plain folders
+    holding only gate results count; a nested bundle or quantize folder does not (a user put it there).
+    """
+    name = entry.name
+    if _TMP_RE.match(name) or (name.startswith(".") and name.endswith(STATE_SUFFIX) and entry.is_dir()):
+        return True
+    legacy = _LEGACY_TMP_RE.match(name)
+    if legacy and legacy["name"] in LEGACY_ARTIFACTS:
+        return True
+    if entry.is_symlink():
+        return current_version(entry) is not None
+    if not entry.is_dir() or kind_of(entry) != "gate":
+        return False
+    return all(p.name in LEGACY_ARTIFACTS or _TMP_RE.match(p.name) for p in entry.iterdir())
+
+
+def _foreign_entry(folder: Path, known: set[str] | None) -> str | None:
+    """The first entry of ``folder`` murso-edge did not write (None when all are its own).
+
+    ``known`` is the recorded listing of an own version (relative paths), or None for a legacy plain folder, where
+    top-level artifact names (and the files its report or manifest lists) are accepted.
+    """
+    if known is None:
+        allowed = _legacy_known(folder)
+        for entry in sorted(folder.iterdir()):
+            if entry.name not in allowed and not _is_own_entry(entry):
+                return entry.name
+        return None
+    for dirpath, dirnames, filenames in os.walk(folder):
+        rel = Path(dirpath).relative_to(folder)
+        for d in list(dirnames):
+            key = f"{(rel / d).as_posix()}/"
+            if key not in known:
+                if not _is_own_entry(Path(dirpath) / d):
+                    return key
+                dirnames.remove(d)  # a nested output of murso-edge: its own rules apply when it is replaced
+        for f in filenames:
+            key = (rel / f).as_posix()
+            if key not in known and not _is_own_entry(Path(dirpath) / f):
+                return key
+    return None
+
+
+def _version_meta(version: Path) -> dict[str, Any] | None:
+    meta = _read_json(version.parent / f"{version.name}.json")
+    return meta if isinstance(meta, dict) and meta.get("format") == OUTPUT_FORMAT else None
+
+
+def _existing_kind(out: Path) -> str | None:
+    version = current_version(out)
+    if version is not None:
+        meta = _version_meta(version) or {}
+        return meta.get("kind") or kind_of(version)
+    return kind_of(out) if out.is_dir() and not out.is_symlink() else None
+
+
+def _check_target(out: Path, overwrite: bool) -> None:
+    """Refuse what must not be replaced; everything accepted here is murso-edge's own (or empty)."""
+    hint = "choose another output or move it away"
+    if out.is_symlink():
+        version = current_version(out)
+        if version is None:
+            raise UserError(f"{out}: is a symbolic link murso-edge did not create; refusing to replace it ({hint})")
+        meta = _version_meta(version)
+        foreign = None if overwrite else _foreign_entry(version, set(meta["files"]) if meta else None)
+        if foreign is not None:
+            raise UserError(f"{out}: holds {foreign}, which murso-edge did not write; refusing to replace it ({hint})")
+        return
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise UserError(f"{out}: an existing file is where the output folder would go; refusing to replace it ({hint})")
+    entries = list(out.iterdir())
+    if not entries or overwrite:
+        return
+    if kind_of(out) is None:
+        raise UserError(
+            f"{out}: folder holds files murso-edge did not write (e.g. {sorted(e.name for e in entries)[0]}); "
+            f"refusing to replace it ({hint})"
+        )
+    foreign = _foreign_entry(out, None)
+    if foreign is not None:
+        raise UserError(f"{out}: holds {foreign}, which murso-edge did not write; refusing to replace it ({hint})")
+
+
+def _check_kind(out: Path, stage: Path, kind: str | None) -> str | None:
+    """The new output's kind; refuses replacing an output of another kind (a bundle over a quantize output)."""
+    new = kind or kind_of(stage)
+    old = _existing_kind(out)
+    if new and old and new != old:
+        raise UserError(f"{out}: holds a {old} output; refusing to replace it with a {new} output (choose another)")
+    return new
 
 
 @contextlib.contextmanager
-def staged_dir(out: Path | str) -> Iterator[Path]:
-    """Yield an empty staging folder that becomes ``out`` (replacing an old one) only if the block succeeds."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    shutil.rmtree(stage, ignore_errors=True)
-    stage.mkdir()
+def _locked(state: Path, out: Path) -> Iterator[None]:
+    """Exclusive, non-blocking lock of one output; the lock file is re-checked so a removed one is never trusted."""
+    for _ in range(5):
+        state.mkdir(parents=True, exist_ok=True)
+        lock = state / "lock"
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666 & ~_umask())
+        except FileNotFoundError:
+            continue  # the folder was removed by a run that just failed; make it again
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise UserError(
+                f"another murso-edge run is writing {out} (lock {lock}); wait for it to finish or choose another output"
+            ) from None
+        try:
+            same = os.fstat(fd).st_ino == os.stat(lock).st_ino
+        except FileNotFoundError:
+            same = False
+        if not same:
+            os.close(fd)
+            continue
+        try:
+            yield
+        finally:
+            os.close(fd)
+        return
+    raise UserError(f"{out}: could not take the output lock {state / 'lock'} (it keeps being removed)")
+
+
+def _rmtree(path: Path) -> None:
+    if path.is_symlink() or path.is_file():
+        path.unlink(missing_ok=True)
+    else:
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def _recover(out: Path, state: Path) -> None:
+    """Finish a legacy migration cut short (journal present, ``out`` missing): point ``out`` at its version."""
+    journal = _read_json(state / "migrating.json")
+    if not isinstance(journal, dict):
+        return
+    target = state / str(journal.get("version", ""))
+    if not os.path.lexists(out) and _VERSION_RE.match(target.name) and target.is_dir():
+        link = state / f"link-{os.getpid()}-{secrets.token_hex(4)}"
+        os.symlink(f"{state.name}/{target.name}", link)
+        os.replace(link, out)
+    (state / "migrating.json").unlink(missing_ok=True)
+
+
+def _sweep(out: Path, state: Path) -> None:
+    """Remove everything in the state folder except the lock and the current version (caller holds the lock)."""
+    current = current_version(out)
+    keep = {"lock"} | ({current.name, f"{current.name}.json"} if current is not None else set())
+    for entry in state.iterdir():
+        if entry.name not in keep:
+            _rmtree(entry)
+
+
+def _sweep_legacy(out: Path) -> None:
+    """Staging folders of the previous implementation (``.NAME.tmp-PID``), and restore an ``.old-PID`` it stranded."""
+    for entry in out.parent.glob(f".{glob_escape(out.name)}.*-*"):
+        m = re.match(rf"^\.{re.escape(out.name)}\.(tmp|old)-(\d+)$", entry.name)
+        if m is None or not entry.is_dir() or entry.is_symlink():
+            continue
+        if owner_alive(int(m[2]), entry.stat().st_mtime):
+            continue
+        if m[1] == "tmp":
+            shutil.rmtree(entry, ignore_errors=True)
+        elif not os.path.lexists(out):
+            entry.rename(out)  # killed between its two renames: the previous output, put back
+        elif kind_of(entry) is not None:
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def glob_escape(name: str) -> str:
+    return re.sub(r"([*?[])", r"[\1]", name)
+
+
+def _renameat2_exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two paths (Linux renameat2 RENAME_EXCHANGE); False where the system cannot."""
     try:
-        yield stage
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        if out.exists():
-            out.rename(old)
-        stage.rename(out)
-        shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    rc = fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange)
+    if rc == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """Hold SIGINT/SIGTERM for the few system calls of a publish, so bookkeeping and link always agree."""
+    sigs = {signal.SIGINT, signal.SIGTERM}
+    try:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    except (AttributeError, ValueError, OSError):
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _fsync_dir(folder: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _publish(out: Path, state: Path, stage: Path, kind: str | None) -> None:
+    """Make the complete stage the current version with one atomic rename of a link (or one exchange)."""
+    version = state / f"v-{time.time_ns()}-{os.getpid()}"
+    meta = {
+        "format": OUTPUT_FORMAT,
+        "kind": kind,
+        "files": _listing(stage),
+        "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "pid": os.getpid(),
+    }
+    with atomic_write(state / f"{version.name}.json") as f:
+        json.dump(meta, f, indent=1)
+    link = state / f"link-{os.getpid()}-{secrets.token_hex(4)}"
+    with _signals_deferred():
+        stage.rename(version)
+        os.symlink(f"{state.name}/{version.name}", link)
+        if out.is_dir() and not out.is_symlink():  # an empty, legacy or --overwrite'd plain folder
+            if not _renameat2_exchange(link, out):
+                with atomic_write(state / "migrating.json") as f:
+                    json.dump({"version": version.name}, f)
+                out.rename(state / f"legacy-{os.getpid()}")
+                os.replace(link, out)
+                (state / "migrating.json").unlink(missing_ok=True)
+        else:
+            os.replace(link, out)
+        _fsync_dir(out.parent)
+
+
+@contextlib.contextmanager
+def staged_dir(
+    out: Path | str, inputs: Iterable[Path | str] = (), *, kind: str | None = None, overwrite: bool = False
+) -> Iterator[Path]:
+    """Yield an empty staging folder that replaces ``out`` atomically, only if the block succeeds.
+
+    ``inputs``: paths the command reads (model, recipe, calibration, data roots, another stage's output); ``out``
+    may not be, contain or lie inside any of them. ``kind`` names the output ("quantize", "bundle", ...; default:
+    recognised from the content) so that an output of another kind is never replaced. ``overwrite`` allows
+    replacing a non-empty folder murso-edge did not write (a ``--overwrite`` flag); files are never replaced.
+    """
+    out = Path(out)
+    if out.name in ("", ".", ".."):
+        raise UserError(f"{out}: not a usable output folder name")
+    inputs = tuple(inputs)
+    check_not_input(out, inputs)
+    _check_target(out, overwrite)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    state = state_dir(out)
+    with _locked(state, out):
+        _recover(out, state)
+        _sweep(out, state)
+        _sweep_legacy(out)
+        check_not_input(out, inputs)
+        _check_target(out, overwrite)
+        stage = state / f"stage-{os.getpid()}-{secrets.token_hex(4)}"
+        stage.mkdir()
+        try:
+            yield stage
+            _publish(out, state, stage, _check_kind(out, stage, kind))
+        except OSError as exc:
+            _rmtree(stage)
+            _reraise_naming(exc, out)
+        except BaseException:
+            _rmtree(stage)
+            raise
+        finally:
+            _drop_state_if_unused(out, state)
+        _sweep(out, state)
+
+
+def _drop_state_if_unused(out: Path, state: Path) -> None:
+    """A first run that failed leaves nothing behind: no version, so the state folder goes (lock file included)."""
+    if current_version(out) is not None:
+        return
+    with contextlib.suppress(OSError):
+        for entry in state.iterdir():
+            if entry.name != "lock":
+                _rmtree(entry)
+        (state / "lock").unlink(missing_ok=True)
+        state.rmdir()

@@ -1,4 +1,4 @@
-"""``murso-edge gate``: check a quantize report and its int8 artifact against a budget on a target; fail closed.
+"""``murso-edge gate``: check a report's candidate artifact (int8 or fp32) against a budget on a target; fail closed.
 
 Exit codes: 0 every check passes, 1 a budget is exceeded, 2 the gate could not evaluate (missing or malformed
 report, artifact whose hash does not match the report, unknown target, bad budget file). Measured values come
@@ -51,8 +51,8 @@ class Budget(BaseModel):
 
 CHECKS = (
     # (check id, limit field, unit, description)
-    ("esa_degradation_rel", "esa_rel_max", "ratio", "relative ESA degradation int8 vs float"),
-    ("esa_degradation_abs", "esa_abs_max", "ESA", "absolute ESA degradation int8 vs float"),
+    ("esa_degradation_rel", "esa_rel_max", "ratio", "relative ESA degradation of the candidate vs the float input"),
+    ("esa_degradation_abs", "esa_abs_max", "ESA", "absolute ESA degradation of the candidate vs the float input"),
     ("param_bytes", "param_bytes_max", "B", "parameter memory at deployed precision"),
     ("peak_activation_bytes", "peak_activation_bytes_max", "B", "peak activation memory of one inference"),
     ("latency_ms_estimate", "latency_ms_max", "ms", "ESTIMATED latency on the target (MACs / calibrated rate)"),
@@ -64,31 +64,76 @@ def _report(path: Path) -> dict[str, Any]:
         raise UserError(f"{path}: report not found")
     try:
         rep = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
         raise UserError(f"{path}: malformed report ({type(exc).__name__})") from None
-    needed = {"degradation": ("esa_rel", "esa_abs"), "float": ("esa",), "int8": ("esa",), "files": ("model_int8.onnx",)}
-    for sect, keys in needed.items():
-        if not isinstance(rep.get(sect), dict):
-            raise UserError(f"{path}: malformed report: missing section '{sect}'")
-        for k in keys:
-            if k not in rep[sect]:
-                raise UserError(f"{path}: malformed report: missing field '{sect}.{k}'")
-    for k in ("esa_rel", "esa_abs"):
-        v = rep["degradation"][k]
-        if not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise UserError(f"{path}: malformed report: 'degradation.{k}' is not a finite number")
+    if not isinstance(rep, dict):
+        raise UserError(f"{path}: malformed report: not a JSON object")
     return rep
 
 
-def _artifact(report_path: Path, rep: dict[str, Any]) -> Path:
-    from murso_edge.runtime.board import sha256_file
+def _number(v: Any, path: Path, field: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise UserError(f"{path}: malformed report: '{field}' is not a finite number")
+    return float(v)
 
-    art = report_path.parent / "model_int8.onnx"
+
+def select_candidate(rep: dict[str, Any], path: Path, name: str | None) -> dict[str, Any]:
+    """The candidate to gate: ``name``, else the report's final one (report v2); v1 reports have one, ``int8``.
+
+    Returns ``{name, file, sha256, precision, degradation}``. The degradation is re-derived from the candidate's
+    and the baseline's ESA, and a report whose stated degradation disagrees with its own figures is refused.
+    """
+    if rep.get("format_version") == 2:
+        cands = rep.get("candidates")
+        if not isinstance(cands, dict) or not cands:
+            raise UserError(f"{path}: malformed report: missing section 'candidates'")
+        name = name or rep.get("final")
+        if name not in cands:
+            raise UserError(f"{path}: no candidate {name!r} (candidates: {', '.join(sorted(cands))})")
+        c = cands[name]
+        base = rep.get("baseline")
+        if not isinstance(c, dict) or not isinstance(base, dict) or not isinstance(c.get("metrics"), dict):
+            raise UserError(f"{path}: malformed report: candidate {name!r} or 'baseline' incomplete")
+        esa = _number(c["metrics"].get("esa"), path, f"candidates.{name}.metrics.esa")
+        base_esa = _number(base.get("esa"), path, "baseline.esa")
+        stated = c.get("degradation") if isinstance(c.get("degradation"), dict) else {}
+        file, sha, precision = c.get("file"), c.get("sha256"), c.get("precision")
+        where = f"candidates.{name}.degradation"
+    else:
+        if name not in (None, "int8"):
+            raise UserError(f"{path}: a format v1 report has one candidate, 'int8'")
+        name = "int8"
+        for sect in ("float", "int8", "degradation", "files"):
+            if not isinstance(rep.get(sect), dict):
+                raise UserError(f"{path}: malformed report: missing section '{sect}'")
+        esa = _number(rep["int8"].get("esa"), path, "int8.esa")
+        base_esa = _number(rep["float"].get("esa"), path, "float.esa")
+        stated, file, precision = rep["degradation"], "model_int8.onnx", "int8"
+        sha = rep["files"].get(file, {}).get("sha256") if isinstance(rep["files"].get(file), dict) else None
+        where = "degradation"
+    if base_esa <= 0:
+        raise UserError(f"{path}: malformed report: baseline ESA {base_esa} is not positive")
+    if not isinstance(file, str) or "/" in file or "\\" in file or file.startswith(".") or not isinstance(sha, str):
+        raise UserError(f"{path}: malformed report: candidate {name!r} has no valid file name and sha256")
+    derived = {"esa_rel": (esa - base_esa) / base_esa, "esa_abs": esa - base_esa}
+    for k, v in derived.items():
+        got = _number(stated.get(k), path, f"{where}.{k}")
+        if abs(got - v) > 1e-9 + 1e-6 * abs(v):
+            raise UserError(
+                f"{path}: field '{where}.{k}' ({got:.6g}) disagrees with the report's own ESA figures ({v:.6g}): "
+                "edited report?"
+            )
+    return {"name": name, "file": file, "sha256": sha, "precision": precision, "degradation": derived}
+
+
+def _artifact(report_path: Path, cand: dict[str, Any]) -> Path:
+    from murso_edge.export.artifacts import sha256_file
+
+    art = report_path.parent / cand["file"]
     if not art.is_file():
-        raise UserError(f"{art}: int8 artifact named in the report not found")
-    want = rep["files"]["model_int8.onnx"].get("sha256")
-    if want != sha256_file(art):
-        raise UserError(f"{art}: sha256 differs from the report's (artifact changed after quantize?)")
+        raise UserError(f"{art}: artifact of candidate {cand['name']!r} named in the report not found")
+    if cand["sha256"] != sha256_file(art):
+        raise UserError(f"{art}: sha256 differs from the report's (artifact changed after the run?)")
     return art
 
 
@@ -103,14 +148,17 @@ def _resolve_limit(value: Limit, target: TargetProfile, name: str) -> float | No
     return float(value)
 
 
-def evaluate_gate(report_path: Path, target: TargetProfile, budget: Budget) -> dict[str, Any]:
+def evaluate_gate(
+    report_path: Path, target: TargetProfile, budget: Budget, candidate: str | None = None
+) -> dict[str, Any]:
     rep = _report(report_path)
-    art = _artifact(report_path, rep)
-    graph = analyse(art)
+    cand = select_candidate(rep, report_path, candidate)
+    art = _artifact(report_path, cand)
+    graph = analyse(art)  # memory and MACs from the artifact itself, not from the report
     precision = "int8" if graph.quantized else "fp32"
     measured = {
-        "esa_degradation_rel": rep["degradation"]["esa_rel"],
-        "esa_degradation_abs": rep["degradation"]["esa_abs"],
+        "esa_degradation_rel": cand["degradation"]["esa_rel"],
+        "esa_degradation_abs": cand["degradation"]["esa_abs"],
         "param_bytes": graph.param_bytes,
         "peak_activation_bytes": graph.peak_activation_bytes,
         "latency_ms_estimate": target.estimate_latency_ms(graph.macs, precision),
@@ -139,6 +187,8 @@ def evaluate_gate(report_path: Path, target: TargetProfile, budget: Budget) -> d
         )
     return {
         "report": str(report_path),
+        "candidate": cand["name"],
+        "precision": precision,
         "artifact": str(art),
         "target": target.name,
         "target_description": target.description,

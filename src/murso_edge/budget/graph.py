@@ -18,7 +18,7 @@ import numpy as np
 import onnx
 from onnx import numpy_helper
 
-from murso_edge.compress.ptq import module_path
+from murso_edge.export.artifacts import module_path
 
 PARAM_OPS = ("Conv", "Gemm", "MatMul", "BatchNormalization")
 PASS_THROUGH = ("Identity",)
@@ -170,7 +170,7 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
         macs = _macs(n, out_shape, const_of(n.input[1]))
         q = any(c[2] for c in counts)
         rep.layers.append(
-            LayerInfo(n.name, n.op_type, module_path(n.name), params, nbytes, macs, out_shape, "int8" if q else "fp32")
+            LayerInfo(n.name, n.op_type, module_path(n), params, nbytes, macs, out_shape, "int8" if q else "fp32")
         )
     rep.params = sum(x.params for x in rep.layers)
     rep.param_bytes = sum(x.param_bytes for x in rep.layers)

@@ -1,20 +1,71 @@
-"""CLI plumbing shared by the commands: user errors become one line on stderr and exit code 2."""
+"""CLI plumbing shared by the commands: one error path for every expected failure.
+
+Every command is wrapped in :func:`user_errors`, which
+
+- turns a :class:`UserError` into ``murso-edge: error: MESSAGE`` on stderr and exit code 2;
+- does the same for an OS error on a user's path (permission, read-only file system, disk full, a folder where a
+  file was expected, ...), naming the path;
+- handles SIGTERM (a CI cancel, ``timeout``) like Ctrl-C: both unwind the stack, so every staging folder and temp
+  file is cleaned up by its context manager, and the command ends with ``murso-edge: interrupted`` and exit 130
+  (143 for SIGTERM);
+- opens an :func:`murso_edge.io.input_scope` in which the command's input options (``--model``, ``--recipe``,
+  ``--data``, ...) are noted, so that no output of the command can replace or contain them.
+
+Unexpected exceptions keep their traceback: they are bugs, and the traceback is the bug report.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import functools
+import inspect
 import json
-from collections.abc import Callable
+import signal
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
 import typer
 
-from murso_edge.errors import UserError
-from murso_edge.io import atomic_write
+from murso_edge.errors import Terminated, UserError
+from murso_edge.io import atomic_write, guard_output_file, input_scope, note_input
 
 F = TypeVar("F", bound=Callable[..., Any])
 EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
+
+# OS errors that describe the user's environment or paths, not a bug in murso-edge
+USER_ERRNOS = frozenset(
+    {
+        errno.EACCES,
+        errno.EPERM,
+        errno.ENOENT,
+        errno.ENOTDIR,
+        errno.EISDIR,
+        errno.EEXIST,
+        errno.ENOTEMPTY,
+        errno.ENOSPC,
+        errno.EDQUOT,
+        errno.EROFS,
+        errno.EFBIG,
+        errno.ENAMETOOLONG,
+        errno.ELOOP,
+        errno.EXDEV,
+        errno.EIO,
+        errno.EMFILE,
+        errno.ENFILE,
+        errno.EBUSY,
+        errno.ETXTBSY,
+    }
+)
+# options that name files or folders a command reads (``submission`` is an input of ``score`` only)
+INPUT_OPTIONS = frozenset(
+    {"model", "recipe", "checkpoint", "data", "labels", "reference", "report", "budget", "scene_from", "resume_from"}
+)
+INPUT_OPTIONS_BY_COMMAND = {"score": frozenset({"submission"})}
 
 
 def fail(message: str, code: int = EXIT_USER_ERROR) -> None:
@@ -22,23 +73,78 @@ def fail(message: str, code: int = EXIT_USER_ERROR) -> None:
     raise typer.Exit(code)
 
 
+def os_error_message(exc: OSError) -> str:
+    """One line for an OS error: the path(s) it concerns, then what the system said."""
+    what = exc.strerror or errno.errorcode.get(exc.errno or 0, "") or str(exc)
+    if exc.filename is not None and exc.filename2 is not None:
+        return f"{exc.filename} -> {exc.filename2}: {what}"
+    if exc.filename is not None:
+        return f"{exc.filename}: {what}"
+    return what
+
+
+def is_user_os_error(exc: BaseException) -> bool:
+    return isinstance(exc, OSError) and exc.errno in USER_ERRNOS
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """While active, SIGTERM raises :class:`Terminated` (a KeyboardInterrupt) in the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, _frame: Any) -> None:
+        raise Terminated(signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _note_inputs(fn: Callable[..., Any], args: tuple, kwargs: dict[str, Any]) -> None:
+    try:
+        bound = inspect.signature(fn).bind_partial(*args, **kwargs)
+    except TypeError:
+        return
+    names = INPUT_OPTIONS | INPUT_OPTIONS_BY_COMMAND.get(fn.__name__, frozenset())
+    for name, value in bound.arguments.items():
+        if name in names and isinstance(value, (str, Path)):
+            note_input(value)
+        elif name in names and isinstance(value, (list, tuple)):
+            note_input(*(v for v in value if isinstance(v, (str, Path))))
+
+
 def user_errors(fn: F) -> F:
-    """Decorator: a :class:`UserError` raised inside a command exits 2 with its one-line message."""
+    """Decorator: expected failures exit 2 with one line; interrupts 130 (SIGTERM 143); bugs keep tracebacks."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
-            return fn(*args, **kwargs)
+            with input_scope(), sigterm_as_interrupt():
+                _note_inputs(fn, args, kwargs)
+                return fn(*args, **kwargs)
         except UserError as exc:
             fail(str(exc))
+        except Terminated:
+            typer.echo("murso-edge: interrupted (SIGTERM)", err=True)
+            raise typer.Exit(EXIT_TERMINATED) from None
         except KeyboardInterrupt:
             typer.echo("murso-edge: interrupted", err=True)
-            raise typer.Exit(130) from None
+            raise typer.Exit(EXIT_INTERRUPTED) from None
+        except OSError as exc:
+            if not is_user_os_error(exc):
+                raise
+            fail(os_error_message(exc))
 
     return wrapper  # type: ignore[return-value]
 
 
 def write_json_atomic(path: Path | str, obj: Any) -> None:
+    """A JSON output (``--json``): never over one of the command's inputs, never half written."""
+    guard_output_file(path)
     with atomic_write(path) as f:
         json.dump(obj, f, indent=2, sort_keys=False)
         f.write("\n")

@@ -213,46 +213,56 @@ def train(
     console.print(f"checkpoint: {path}")
 
 
+def _print_candidates(r: dict, name: str, output: str) -> None:
+    t = Table(title=f"{name}: baseline vs candidates on {r['data']['eval']} ({r['data']['n_images']} images)")
+    for col in ("model", "ESA", "vs baseline", "e_q (deg)", "e_t (rel)", "e_t (m)", "param bytes", "latency (ms)"):
+        t.add_column(col, justify="right")
+    b = r["baseline"]
+    t.add_row(
+        "baseline (torch)",
+        f"{b['esa']:.5f}",
+        "",
+        f"{b['e_q_deg']:.3f}",
+        f"{b['e_t_rel']:.5f}",
+        f"{b['e_t_m']:.4f}",
+        f"{4 * r['params']['count']:,}",
+        "",
+    )
+    for c in r["candidates"].values():
+        m = c["metrics"]
+        t.add_row(
+            f"{c['name']} ({c['precision']}){' *' if c['name'] == r['final'] else ''}",
+            f"{m['esa']:.5f}",
+            f"{100 * c['degradation']['esa_rel']:+.3f} %",
+            f"{m['e_q_deg']:.3f}",
+            f"{m['e_t_rel']:.5f}",
+            f"{m['e_t_m']:.4f}",
+            f"{c['param_bytes']:,}",
+            f"{c['latency_ms']:.2f}",
+        )
+    console.print(t)
+    console.print(
+        f"final candidate {r['final']}: ESA degradation {100 * r['degradation']['esa_rel']:+.3f} % relative; "
+        f"report: {output}/report.md"
+    )
+
+
 @app.command()
 @user_errors
 def quantize(
-    recipe: Path = typer.Option(..., "--recipe", help="Quantization recipe YAML (recipes/int8.yaml)."),
-    set_: list[str] = typer.Option([], "--set", help="Override one recipe field: a.b=value (repeatable)."),
+    recipe: Path = typer.Option(..., "--recipe", help="Recipe YAML (recipes/int8.yaml; v2 stage list or v1)."),
+    set_: list[str] = typer.Option([], "--set", help="Override one recipe field: a.b=value, stages.N.x=value."),
 ) -> None:
-    """int8 post-training quantization to an ONNX QDQ artifact, with float vs int8 ESA measured on the same images."""
-    from murso_edge.compress.pipeline import run_quantize
-    from murso_edge.compress.recipe import QuantizeRecipe
-    from murso_edge.config import load_config
+    """Run a recipe's compression stages (fold_bn, ptq, qat, prune_*, finetune, ...) and measure every artifact."""
+    from murso_edge.pipeline.recipe import load_recipe
+    from murso_edge.pipeline.runner import run_recipe
 
-    cfg = load_config(QuantizeRecipe, recipe, set_)
-    r = run_quantize(cfg)
-    t = Table(title=f"{cfg.name}: float vs int8 on {r['data']['eval']} ({r['data']['n_images']} images)")
-    for col in ("model", "ESA", "e_q (deg)", "e_t (rel)", "e_t (m)", "size (B)", "latency (ms)"):
-        t.add_column(col, justify="right")
-    fp, i8 = r["files"]["model_fp32.onnx"], r["files"]["model_int8.onnx"]
-    t.add_row(
-        "float",
-        f"{r['float']['esa']:.5f}",
-        f"{r['float']['e_q_deg']:.3f}",
-        f"{r['float']['e_t_rel']:.5f}",
-        f"{r['float']['e_t_m']:.4f}",
-        f"{fp['bytes']:,}",
-        f"{r['latency_ms']['fp32_ort']:.2f}",
-    )
-    t.add_row(
-        "int8",
-        f"{r['int8']['esa']:.5f}",
-        f"{r['int8']['e_q_deg']:.3f}",
-        f"{r['int8']['e_t_rel']:.5f}",
-        f"{r['int8']['e_t_m']:.4f}",
-        f"{i8['bytes']:,}",
-        f"{r['latency_ms']['int8_ort']:.2f}",
-    )
-    console.print(t)
-    console.print(
-        f"ESA degradation {100 * r['degradation']['esa_rel']:+.3f} % relative; "
-        f"int8 file {i8['bytes'] / fp['bytes']:.1%} of fp32; report: {cfg.output}/report.md"
-    )
+    cfg = load_recipe(recipe, set_)
+    r = run_recipe(cfg, recipe)
+    _print_candidates(r, cfg.name, cfg.output)
+
+
+app.command("compress", help="Alias of quantize: run a recipe's stages.")(quantize)
 
 
 @app.command("calib-list")
@@ -318,6 +328,7 @@ def inspect(
 def gate(
     report: Path = typer.Option(..., "--report", help="report.json written by murso-edge quantize."),
     target: str = typer.Option(..., "--target", help="Target profile name (recipes/targets/) or YAML path."),
+    candidate: str | None = typer.Option(None, "--candidate", help="Candidate to gate (default: the report's final)."),
     budget: Path = typer.Option(Path("recipes/budgets/default.yaml"), "--budget", help="Budget YAML."),
     set_: list[str] = typer.Option([], "--set", help="Override a budget field, e.g. defaults.latency_ms_max=50."),
     out_dir: Path | None = typer.Option(
@@ -331,15 +342,23 @@ def gate(
     try:
         prof = load_target(target)
         bud = load_budget(budget, set_)
-        g = evaluate_gate(report, prof, bud)
-        paths = write_gate_outputs(g, out_dir or report.parent / f"gate-{prof.name}")
+        g = evaluate_gate(report, prof, bud, candidate)
+        default_out = (
+            report.parent / f"gate-{prof.name}"
+            if candidate is None
+            else report.parent / f"gate-{prof.name}-{g['candidate']}"
+        )
+        paths = write_gate_outputs(g, out_dir or default_out)
     except UserError as exc:
         typer.echo(f"murso-edge: error: gate could not evaluate: {exc}", err=True)
         raise typer.Exit(2) from None
     except Exception as exc:  # noqa: BLE001 - fail closed: never pass because the gate broke
         typer.echo(f"murso-edge: error: gate could not evaluate: {type(exc).__name__}: {exc}", err=True)
         raise typer.Exit(2) from None
-    t = Table(title=f"gate on {prof.name}: {'PASSED' if g['passed'] else 'FAILED'}")
+    t = Table(
+        title=f"gate on {prof.name}, candidate {g['candidate']} ({g['precision']}): "
+        f"{'PASSED' if g['passed'] else 'FAILED'}"
+    )
     for col in ("check", "status", "measured", "limit", "margin"):
         t.add_column(col, justify="left" if col == "check" else "right")
     from murso_edge.budget.gate import _fmt
@@ -400,20 +419,32 @@ def fit_table(
 @app.command()
 @user_errors
 def export(
-    recipe: Path = typer.Option(..., "--recipe", help="The quantize recipe whose output to bundle."),
+    recipe: Path | None = typer.Option(None, "--recipe", help="The recipe whose output folder to bundle from."),
+    report: Path | None = typer.Option(None, "--report", help="Or: the report.json of a run."),
+    candidate: str | None = typer.Option(None, "--candidate", help="Candidate to bundle (default: the final one)."),
     out: Path = typer.Option(Path("bundle"), "--out", help="Bundle folder to write."),
     target: str | None = typer.Option(None, "--target", help="Record this target profile in the manifest."),
-    precision: str = typer.Option("int8", "--precision", help="int8 (the deploy artifact) or fp32 (its float twin)."),
+    precision: str | None = typer.Option(None, "--precision", help="Deprecated: 'fp32' = --candidate fp32."),
     set_: list[str] = typer.Option([], "--set", help="Override one recipe field."),
 ) -> None:
-    """Write the deploy bundle: int8 model with in-graph decoding, pre-processing spec, runtime, manifest."""
-    from murso_edge.compress.recipe import QuantizeRecipe
-    from murso_edge.config import load_config
-    from murso_edge.export.bundle import export_bundle
+    """Write the deploy bundle: a candidate with in-graph decoding, pre-processing spec, runtime, manifest."""
+    from murso_edge.export.bundle import export_bundle, report_folder
 
-    cfg = load_config(QuantizeRecipe, recipe, set_)
-    man = export_bundle(cfg, out, target, precision)
-    t = Table(title=f"bundle {out}")
+    if (recipe is None) == (report is None):
+        raise UserError("export: give exactly one of --recipe or --report")
+    if precision is not None:
+        if precision not in ("int8", "fp32"):
+            raise UserError(f"--precision {precision!r}: expected int8 or fp32")
+        if candidate is not None:
+            raise UserError("export: --precision and --candidate cannot be combined; use --candidate")
+        candidate = "fp32" if precision == "fp32" else None
+    if recipe is not None:
+        from murso_edge.pipeline.recipe import load_recipe
+
+        report = report_folder(load_recipe(recipe, set_).output)
+    assert report is not None
+    man = export_bundle(report, out, target, candidate)
+    t = Table(title=f"bundle {out} (candidate {man['model_card']['candidate']})")
     t.add_column("file")
     t.add_column("bytes", justify="right")
     t.add_column("sha256")

@@ -23,12 +23,30 @@ def fake_quant_per_channel(w: torch.Tensor, bits: int = 8) -> torch.Tensor:
     return torch.clamp(torch.round(w / scale), -qmax, qmax) * scale
 
 
+def fake_quant_per_tensor(w: torch.Tensor, bits: int = 8) -> torch.Tensor:
+    """Per-tensor symmetric quantise-dequantise (one scale for the whole weight, as a per-tensor PTQ uses)."""
+    qmax = 2 ** (bits - 1) - 1
+    scale = w.abs().amax().clamp_min(1e-12) / qmax
+    return torch.clamp(torch.round(w / scale), -qmax, qmax) * scale
+
+
 @torch.no_grad()
-def correct_bias(model: nn.Module, batches: Iterable[torch.Tensor], skip: set[str] | None = None) -> nn.Module:
-    """Return a copy of a BN-folded model whose conv/linear biases absorb the expected int8 weight error."""
+def correct_bias(
+    model: nn.Module, batches: Iterable[torch.Tensor], skip: set[str] | None = None, per_channel: bool = True
+) -> nn.Module:
+    """Return a copy of a BN-folded model whose conv/linear biases absorb the expected int8 weight error.
+
+    ``per_channel`` must match the weight quantization that follows. A bias-free Linear (the inner factor of a
+    low-rank head) is left alone: giving it a bias would change the model's shape description.
+    """
     model = copy.deepcopy(model).eval()
+    fake_quant = fake_quant_per_channel if per_channel else fake_quant_per_tensor
     layers = {
-        n: m for n, m in model.named_modules() if isinstance(m, (nn.Conv2d, nn.Linear)) and n not in (skip or set())
+        n: m
+        for n, m in model.named_modules()
+        if isinstance(m, (nn.Conv2d, nn.Linear))
+        and n not in (skip or set())
+        and not (isinstance(m, nn.Linear) and m.bias is None)
     }
     sums: dict[str, torch.Tensor] = {}
     count = {"n": 0}
@@ -51,7 +69,7 @@ def correct_bias(model: nn.Module, batches: Iterable[torch.Tensor], skip: set[st
         raise ValueError("bias correction needs calibration images")
     for name, m in layers.items():
         ex = sums[name] / count["n"]
-        err = fake_quant_per_channel(m.weight) - m.weight
+        err = fake_quant(m.weight) - m.weight
         if isinstance(m, nn.Linear):
             shift = err @ ex
         elif m.groups == m.in_channels and m.groups > 1:

@@ -4,10 +4,17 @@ A calibration set is a small YAML file under ``calibration/``: either a seeded s
 (``kind: synthetic``) or an explicit list of SPEED image filenames (``kind: speed_list``), usually chosen
 stratified by distance with ``murso-edge calib-list`` so that near and far targets both set the ranges.
 The quantizer sees it through onnxruntime's ``CalibrationDataReader`` protocol.
+
+A set holds at most ``MAX_CALIBRATION_IMAGES`` images: ranges settle after a few hundred, and the histogram
+calibrators keep every activation of every image in memory, so a typo of ``n: 100000000`` is refused up front
+instead of running for days. Progress is reported as a tqdm bar on a terminal, and as a plain line on stderr at
+most every ``PROGRESS_INTERVAL_S`` seconds where there is none (a CI log).
 """
 
 from __future__ import annotations
 
+import sys
+import time
 from pathlib import Path
 from typing import Literal
 
@@ -22,17 +29,20 @@ from murso_edge.errors import UserError
 from murso_edge.io import atomic_write
 from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
 
+MAX_CALIBRATION_IMAGES = 10_000
+PROGRESS_INTERVAL_S = 10.0
+
 
 class CalibrationSet(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["synthetic", "speed_list"]
-    n: int | None = Field(None, ge=0)  # synthetic: number of images
+    n: int | None = Field(None, ge=0, le=MAX_CALIBRATION_IMAGES)  # synthetic: number of images
     split: str = "calib"
     seed: int | None = None  # synthetic: overrides the split's seed
     scene: SceneSpec | None = None  # synthetic: default = the model's training scene
     root: str | None = None  # speed_list
-    files: list[str] | None = None  # speed_list
+    files: list[str] | None = Field(None, max_length=MAX_CALIBRATION_IMAGES)  # speed_list
     description: str = ""
 
     @model_validator(mode="after")
@@ -44,6 +54,10 @@ class CalibrationSet(BaseModel):
                 raise ValueError(f"unknown synthetic split {self.split!r}")
         elif not self.root or self.files is None:
             raise ValueError("'root' and 'files' are required for kind speed_list")
+        elif len(set(self.files)) != len(self.files):
+            seen: set[str] = set()
+            dup = next(f for f in self.files if f in seen or seen.add(f))
+            raise ValueError(f"'files' lists {dup!r} more than once")
         return self
 
     @property
@@ -73,11 +87,25 @@ class PoseCalibrationReader(CalibrationDataReader):
     """Feeds calibration batches to onnxruntime's calibrators (``get_next`` -> {"image": batch} or None)."""
 
     def __init__(self, data, pre: Preprocessing, batch_size: int = 16, progress=None) -> None:
+        if batch_size < 1:
+            raise UserError(f"calibration batch size {batch_size}: must be >= 1")
         self.data, self.pre, self.batch_size, self.progress = data, pre, batch_size, progress
+        self._last_line = time.monotonic()
         self.rewind()
 
     def rewind(self) -> None:
         self._start = 0
+
+    def _report(self, done: int) -> None:
+        """Advance the bar; without a visible bar, print a line now and then so a long run is never silent."""
+        if self.progress is not None:
+            self.progress.update(done - self._start)
+        if self.progress is not None and not getattr(self.progress, "disable", False):
+            return
+        now = time.monotonic()
+        if now - self._last_line >= PROGRESS_INTERVAL_S or done == len(self.data):
+            self._last_line = now
+            print(f"calibrate: {done}/{len(self.data)} images", file=sys.stderr, flush=True)
 
     def batches(self):
         for start in range(0, len(self.data), self.batch_size):
@@ -89,8 +117,7 @@ class PoseCalibrationReader(CalibrationDataReader):
             return None
         end = min(len(self.data), self._start + self.batch_size)
         x = np.stack([to_input(self.data[i].image, self.pre) for i in range(self._start, end)])
-        if self.progress is not None:
-            self.progress.update(end - self._start)
+        self._report(end)
         self._start = end
         return {"image": x}
 
@@ -102,8 +129,11 @@ def stratified_speed_list(root: Path, split: str, n: int, seed: int = 0) -> Cali
     ds = SpeedDataset(root, split)
     if not ds.labelled:
         raise UserError(f"{ds.labels_path}: a stratified list needs labelled images")
-    if not 0 < n <= len(ds):
-        raise UserError(f"--n {n}: must be between 1 and {len(ds)} (images in split {split!r})")
+    if not 0 < n <= min(len(ds), MAX_CALIBRATION_IMAGES):
+        raise UserError(
+            f"--n {n}: must be between 1 and {min(len(ds), MAX_CALIBRATION_IMAGES)} "
+            f"(images in split {split!r}: {len(ds)}; a calibration set holds at most {MAX_CALIBRATION_IMAGES})"
+        )
     dist = np.array([np.linalg.norm(t) for _, _, t in ds.entries])
     order = np.argsort(dist, kind="stable")
     rng = np.random.default_rng(seed)

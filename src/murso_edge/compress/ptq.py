@@ -1,40 +1,42 @@
 """int8 post-training quantization of an ONNX graph with onnxruntime's static quantizer (QDQ format).
 
 onnxruntime.quantization is the engine (calibrators, QDQ insertion, per-channel weights); this module maps the
-recipe's settings onto it and resolves ``keep_float`` patterns against the module paths that the torch exporter
-writes into node names (``/features/features.0/features.0.0/Conv`` -> ``features.0.0``).
+recipe's settings onto it and resolves ``keep_float`` patterns against the module paths the exporter records
+(``murso_edge.export.artifacts.module_path``: ``/features/features.0/features.0.0/Conv`` -> ``features.0.0``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
 import logging
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Protocol
 
 import onnx
 from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
-from murso_edge.compress.recipe import QuantizeSettings
+from murso_edge.compress.recipe import ActivationSettings, CalibrationSettings, QuantizeSettings, WeightSettings
 from murso_edge.errors import UserError
+from murso_edge.export.artifacts import module_path
+
+
+class PtqLike(Protocol):
+    """What the quantizer reads from a ptq stage's settings (recipe v1's ``quantize:`` section has it too)."""
+
+    weights: WeightSettings
+    activations: ActivationSettings
+    calibration: CalibrationSettings
+    float_head_outputs: bool
+    keep_float: list[str]
+
 
 METHODS = {
     "minmax": CalibrationMethod.MinMax,
     "percentile": CalibrationMethod.Percentile,
     "entropy": CalibrationMethod.Entropy,
 }
-
-
-def module_path(node_name: str) -> str:
-    """torch module path of an exported node: ``/features/features.1/conv/conv.0/conv.0.0/Conv`` ->
-    ``features.1.conv.0.0`` (each scope repeats its parent's local name for Sequential children)."""
-    parts = [p for p in node_name.split("/") if p][:-1]
-    if not parts:
-        return node_name
-    path, prev = parts[0], parts[0]
-    for comp in parts[1:]:
-        path += comp[len(prev) :] if comp.startswith(prev + ".") else "." + comp
-        prev = comp
-    return path
 
 
 def resolve_keep_float(proto: onnx.ModelProto, patterns: list[str]) -> list[str]:
@@ -45,7 +47,7 @@ def resolve_keep_float(proto: onnx.ModelProto, patterns: list[str]) -> list[str]
             n.name
             for n in proto.graph.node
             if n.op_type in ("Conv", "Gemm", "MatMul")
-            and (fnmatch.fnmatchcase(module_path(n.name), pat) or fnmatch.fnmatchcase(n.name, pat))
+            and (fnmatch.fnmatchcase(module_path(n), pat) or fnmatch.fnmatchcase(n.name, pat))
         ]
         if not hit:
             raise UserError(f"quantize.keep_float: pattern {pat!r} matches no Conv/Gemm layer")
@@ -53,7 +55,20 @@ def resolve_keep_float(proto: onnx.ModelProto, patterns: list[str]) -> list[str]
     return names
 
 
-def quantize_int8(fp32_path: Path, out_path: Path, reader, settings: QuantizeSettings) -> list[str]:
+@contextlib.contextmanager
+def _quiet_root_logger() -> Iterator[None]:
+    """onnxruntime's quantizer logs through the root logger at INFO/WARNING for every node; quiet it for the call
+    only, and give the process its logging configuration back afterwards."""
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        root.setLevel(level)
+
+
+def quantize_int8(fp32_path: Path, out_path: Path, reader, settings: QuantizeSettings | PtqLike) -> list[str]:
     """Write the QDQ int8 model; returns the node names kept in float."""
     proto = onnx.load(str(fp32_path))
     keep = resolve_keep_float(proto, settings.keep_float)
@@ -73,17 +88,17 @@ def quantize_int8(fp32_path: Path, out_path: Path, reader, settings: QuantizeSet
         extra["CalibNumBins"] = cal.num_bins
     if cal.method == "percentile":
         extra["CalibPercentile"] = cal.percentile
-    logging.getLogger("root").setLevel(logging.ERROR)
-    quantize_static(
-        str(fp32_path),
-        str(out_path),
-        reader,
-        quant_format=QuantFormat.QDQ,
-        per_channel=settings.weights.per_channel,
-        activation_type=QuantType.QUInt8 if settings.activations.dtype == "uint8" else QuantType.QInt8,
-        weight_type=QuantType.QInt8,
-        nodes_to_exclude=keep,
-        calibrate_method=METHODS[cal.method],
-        extra_options=extra,
-    )
+    with _quiet_root_logger():
+        quantize_static(
+            str(fp32_path),
+            str(out_path),
+            reader,
+            quant_format=QuantFormat.QDQ,
+            per_channel=settings.weights.per_channel,
+            activation_type=QuantType.QUInt8 if settings.activations.dtype == "uint8" else QuantType.QInt8,
+            weight_type=QuantType.QInt8,
+            nodes_to_exclude=keep,
+            calibrate_method=METHODS[cal.method],
+            extra_options=extra,
+        )
     return keep

@@ -1,6 +1,6 @@
 """Camera and pose geometry shared by the SPEED readers, the renderer and the augmentations.
 
-Conventions (../shared/reference/speed-format.md): scalar-first Hamilton quaternions ``q_vbs2tango``; a body point
+Conventions (docs/reference/speed-format.md): scalar-first Hamilton quaternions ``q_vbs2tango``; a body point
 ``p`` maps to the camera frame as ``R(q) p + r``; pinhole projection ``u = fx x/z + cx``, ``v = fy y/z + cy``.
 """
 

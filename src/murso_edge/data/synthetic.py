@@ -13,6 +13,8 @@ light, black space or a textured Earth behind, slight blur and sensor noise. Pol
 
 from __future__ import annotations
 
+import operator
+
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -208,6 +210,28 @@ def render_sample(
     return img, q, t
 
 
+# Bounds on what may be rendered: below 16 px the target is a few pixels (and 0 divides by zero); above 8192 px a
+# side, or 3840x2400 pixels in all (4x SPEED's frame), one supersampled frame would need gigabytes.
+MIN_IMAGE_SIDE = 16
+MAX_IMAGE_SIDE = 8192
+MAX_IMAGE_PIXELS = 3840 * 2400
+MAX_IMAGES = 1 << 40
+
+
+def check_render_size(width: int, height: int) -> None:
+    """Refuse an image size the renderer cannot or should not draw (one line, naming the limits)."""
+    from murso_edge.errors import UserError
+
+    try:
+        width, height = operator.index(width), operator.index(height)
+    except TypeError:
+        raise UserError(f"image size {width!r}x{height!r}: expected whole numbers of pixels") from None
+    if not (MIN_IMAGE_SIDE <= width <= MAX_IMAGE_SIDE and MIN_IMAGE_SIDE <= height <= MAX_IMAGE_SIDE):
+        raise UserError(f"image size {width}x{height}: each side must be {MIN_IMAGE_SIDE} to {MAX_IMAGE_SIDE} pixels")
+    if width * height > MAX_IMAGE_PIXELS:
+        raise UserError(f"image size {width}x{height}: more than {MAX_IMAGE_PIXELS:,} pixels (3840x2400)")
+
+
 # Fixed seeds of the named synthetic splits. Training draws from an unbounded stream of SPLIT_SEEDS["train"];
 # the others are never used for training, so a model is judged on images it cannot have seen.
 SPLIT_SEEDS = {"train": 0, "val": 1, "calib": 2, "test": 3}
@@ -220,6 +244,11 @@ class SyntheticDataset:
     """
 
     def __init__(self, seed: int, n: int, camera: Camera, spec: SceneSpec | None = None, offset: int = 0) -> None:
+        from murso_edge.errors import UserError
+
+        check_render_size(camera.width, camera.height)
+        if not 0 <= int(n) <= MAX_IMAGES or int(offset) < 0:
+            raise UserError(f"synthetic split: {n} images from index {offset} is out of range (0 to {MAX_IMAGES})")
         self.seed, self.n, self.camera = int(seed), int(n), camera
         self.spec = spec or SceneSpec()
         self.offset = int(offset)

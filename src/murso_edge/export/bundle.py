@@ -21,38 +21,51 @@ import numpy as np
 import onnx
 from onnxruntime import __version__ as ort_version
 
-from murso_edge.compress.pipeline import versions
-from murso_edge.compress.recipe import QuantizeRecipe
+from murso_edge.budget.gate import select_candidate
 from murso_edge.errors import UserError
+from murso_edge.export.artifacts import REPORT_JSON, sha256_file, versions
 from murso_edge.export.decode_graph import SQUARINGS, append_decoding
 from murso_edge.export.onnx_graph import get_meta, save_onnx_atomic, set_meta
 from murso_edge.export.ort_optimize import HOST_ONLY_OPTIMIZERS, optimize_offline
 from murso_edge.io import staged_dir
-from murso_edge.model.orientation import OrientationBins
 from murso_edge.runtime import board
-from murso_edge.runtime.board import sha256_file
 
 BUNDLE_FORMAT = "murso-edge-bundle"
+CARD_KEYS = ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images")
+
+
+def _candidate_metrics(report: dict[str, Any], name: str) -> dict[str, Any]:
+    if report.get("format_version") == 2:
+        return report["candidates"][name]["metrics"]
+    return report["int8"]
 
 
 def _write_json(path: Path, obj: Any) -> None:
     path.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
+def report_folder(output: Path | str) -> Path:
+    return Path(output) / REPORT_JSON
+
+
 def export_bundle(
-    recipe: QuantizeRecipe, out: Path, target: str | None = None, precision: str = "int8"
+    report_path: Path, out: Path, target: str | None = None, candidate: str | None = None
 ) -> dict[str, Any]:
-    """Bundle the quantize stage's ``model_int8.onnx`` (or, with ``precision="fp32"``, its float twin)."""
-    qdir = Path(recipe.output)
-    report_path = qdir / "report.json"
+    """Bundle one candidate of a run (default: the report's final one; ``fp32`` for the float twin)."""
     if not report_path.is_file():
-        raise UserError(f"{report_path}: no quantize report; run 'murso-edge quantize --recipe ...' first")
-    report = json.loads(report_path.read_text())
-    if precision not in ("int8", "fp32"):
-        raise UserError(f"--precision {precision!r}: expected int8 or fp32")
-    art = qdir / f"model_{precision}.onnx"
-    if not art.is_file() or sha256_file(art) != report["files"][art.name]["sha256"]:
+        raise UserError(f"{report_path}: no report; run 'murso-edge quantize --recipe ...' first")
+    try:
+        report = json.loads(report_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"{report_path}: malformed report ({type(exc).__name__})") from None
+    if not isinstance(report, dict):
+        raise UserError(f"{report_path}: malformed report: not a JSON object")
+    cand = select_candidate(report, report_path, candidate)
+    art = report_path.parent / cand["file"]
+    if not art.is_file() or sha256_file(art) != cand["sha256"]:
         raise UserError(f"{art}: missing or not the artifact the report describes (re-run quantize)")
+    precision = cand["precision"] if cand["precision"] in ("int8", "fp32") else "fp32"
+    metrics = _candidate_metrics(report, cand["name"])
     proto = onnx.load(str(art))
     meta = get_meta(proto)
     if meta is None:
@@ -63,7 +76,7 @@ def export_bundle(
 
         profile = load_target(target).model_dump()
 
-    decoded = append_decoding(proto, meta.model.bins, meta.model.position_encoding)
+    decoded = append_decoding(proto, meta.model.orientation_bins(), meta.model.position_encoding)
     set_meta(decoded, meta)
 
     with staged_dir(out) as stage:
@@ -96,10 +109,11 @@ def export_bundle(
             "power_iteration_squarings": SQUARINGS,
             "quaternion_convention": "scalar-first Hamilton, q_vbs2tango (SPEED)",
         }
-        if meta.model.bins is not None:
-            ob = OrientationBins(meta.model.bins)
+        ob = meta.model.orientation_bins()
+        if ob is not None:
             dec["bin_quaternions"] = np.round(ob.quaternions, 9).tolist()
             dec["redundant_bins"] = np.flatnonzero(ob.redundant).tolist()
+            dec["bin_grid_indices"] = ob.indices.tolist()  # each output's index into the bins^3 grid
         _write_json(stage / "decoding.json", dec)
         shutil.copyfile(board.__file__, stage / "run.py")
         files = {p.name: {"bytes": p.stat().st_size, "sha256": sha256_file(p)} for p in sorted(stage.iterdir())}
@@ -119,12 +133,12 @@ def export_bundle(
             "outputs": {"position": ["batch", 3], "quaternion": ["batch", 4]},
             "files": files,
             "model_card": {
-                "source_model": report["model"],
-                "evaluated_on": report["data"],
-                "float": {k: report["float"][k] for k in ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images")},
-                "int8": {k: report["int8"][k] for k in ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images")},
-                "this_bundle": "int8" if precision == "int8" else "float_onnx",
-                "degradation": report["degradation"],
+                "source_model": report.get("model"),
+                "evaluated_on": report.get("data"),
+                "float": {k: report["float"][k] for k in CARD_KEYS},
+                "candidate": cand["name"],
+                "this_bundle": {k: metrics[k] for k in CARD_KEYS},
+                "degradation": cand["degradation"],
                 "training": meta.training.get("data", ""),
             },
             "quantize_report_sha256": sha256_file(report_path),

@@ -24,8 +24,13 @@ def _const(name: str, arr: np.ndarray) -> onnx.TensorProto:
     return numpy_helper.from_array(np.asarray(arr), name)
 
 
-def append_decoding(proto: onnx.ModelProto, bins: int | None, position_encoding: str) -> onnx.ModelProto:
-    """Return a copy of ``proto`` whose outputs are ``position`` (B, 3) and ``quaternion`` (B, 4)."""
+def append_decoding(
+    proto: onnx.ModelProto, bins: OrientationBins | int | None, position_encoding: str
+) -> onnx.ModelProto:
+    """Return a copy of ``proto`` whose outputs are ``position`` (B, 3) and ``quaternion`` (B, 4).
+
+    ``bins`` is the head's :class:`OrientationBins` (a pruned head's kept bins only) or a bin count for a full grid.
+    """
     m = onnx.ModelProto.FromString(proto.SerializeToString())
     g = m.graph
     nodes, inits = [], []
@@ -38,7 +43,7 @@ def append_decoding(proto: onnx.ModelProto, bins: int | None, position_encoding:
     if bins is None:
         q = node("LpNormalization", ["ori"], ["dec_q_raw"], axis=1, p=2)
     else:
-        ob = OrientationBins(bins)
+        ob = bins if isinstance(bins, OrientationBins) else OrientationBins(bins)
         h = ob.quaternions.astype(np.float64)
         outer = (h[:, :, None] * h[:, None, :]).reshape(-1, 16).astype(np.float32)
         inits += [

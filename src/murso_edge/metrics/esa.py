@@ -10,9 +10,34 @@ from typing import Any
 
 import numpy as np
 
+from murso_edge.errors import BadDataError
+
 SPEEDPLUS_ET_FLOOR = 0.002173
 SPEEDPLUS_EQ_FLOOR_DEG = 0.169  # not confirmed by the organisers (reference notes)
 DEFAULT_DISTANCE_EDGES = (0.0, 5.0, 10.0, 15.0, 20.0, 30.0, float("inf"))
+
+
+def check_poses(q: np.ndarray, t: np.ndarray, what: str, positive_distance: bool = False) -> None:
+    """Refuse poses an ESA score would silently turn into NaN: non-finite values, a zero quaternion, zero distance.
+
+    ``abs(nan - 1) > tol`` is False, so finiteness must be tested explicitly. The message names the image index and
+    how many images are affected; callers that know file names say which.
+    """
+    q, t = np.asarray(q, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    if q.ndim != 2 or q.shape[-1] != 4 or t.ndim != 2 or t.shape[-1] != 3 or len(q) != len(t):
+        raise ValueError(f"{what}: expected quaternions (N, 4) and positions (N, 3), got {q.shape} and {t.shape}")
+    checks = (
+        (~(np.isfinite(q).all(axis=1) & np.isfinite(t).all(axis=1)), "is not finite (NaN/Inf)"),
+        (np.linalg.norm(np.nan_to_num(q), axis=1) < 1e-12, "has a zero quaternion"),
+    )
+    if positive_distance:
+        checks += ((np.linalg.norm(np.nan_to_num(t), axis=1) <= 0, "has a zero position (distance 0)"),)
+    for bad, problem in checks:
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise BadDataError(
+                f"{what} pose of image {i} {problem}: q={q[i].tolist()}, t={t[i].tolist()} ({int(bad.sum())} images)"
+            )
 
 
 def orientation_error(q_true: np.ndarray, q_pred: np.ndarray) -> np.ndarray:
@@ -42,8 +67,11 @@ def esa_score(
 
     Returns ``esa``, ``e_q_deg``, ``e_q_rad``, ``e_t_rel``, ``e_t_m``, ``n_images`` (means) and ``per_image``
     arrays (``score``, ``e_q``, ``e_t``, ``e_t_m``). With ``speedplus_floors`` errors below the SPEED+ ground-truth
-    precision are set to 0 before averaging, as in the 2021 challenge.
+    precision are set to 0 before averaging, as in the 2021 challenge. Non-finite or degenerate poses raise
+    :class:`~murso_edge.errors.BadDataError` (a ``ValueError``) instead of giving ``ESA = nan``.
     """
+    check_poses(q_true, t_true, "ground-truth", positive_distance=True)
+    check_poses(q_pred, t_pred, "predicted")
     e_q = orientation_error(q_true, q_pred)
     e_t, e_t_m = position_error(t_true, t_pred)
     if len(e_q) == 0:

@@ -67,6 +67,12 @@ class CheckpointMeta:
         d = asdict(self)
         d["preprocessing"]["mean"] = list(self.preprocessing.mean)
         d["preprocessing"]["std"] = list(self.preprocessing.std)
+        # An unpruned model serialises exactly as in format v1 (older readers, and byte-identical artifacts).
+        for k in ("num_features", "kept_bins", "ori_rank"):
+            if d["model"][k] is None:
+                del d["model"][k]
+            elif k == "kept_bins":
+                d["model"][k] = list(d["model"][k])
         return d
 
     @classmethod

@@ -1,6 +1,6 @@
 """Orientation encoding of Mobile-URSONet: Euler-angle bins, soft targets and Markley averaging.
 
-Follows docs/orientation-encoding.md (URSONet / Mobile-URSONet; the paper's section on soft classification):
+Follows docs/reference/orientation-encoding.md (URSONet / Mobile-URSONet; the paper's section on soft classification):
 - ``N`` bins per Euler dimension, end points included, cartesian product (yaw, pitch, roll) with roll fastest;
 - each bin a scalar-first Hamilton quaternion, intrinsic Z-Y-X;
 - redundant bins (yaw/roll == max, gimbal-locked pitch) get a zero soft target;

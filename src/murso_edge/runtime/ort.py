@@ -12,7 +12,6 @@ import torch
 from murso_edge.errors import UserError
 from murso_edge.export.onnx_graph import get_meta
 from murso_edge.export.ort_optimize import portable_session, session_options
-from murso_edge.model.orientation import OrientationBins
 from murso_edge.model.ursonet import decode_orientation, decode_position
 
 ort.set_default_logger_severity(3)
@@ -40,7 +39,7 @@ class OrtPosePredictor:
         self.meta, self.path = meta, path
         # Accuracy is measured on the kernels the board runs (see export/ort_optimize.py), not x86-only ones.
         self.session = portable_session(path, threads)
-        self.bins = OrientationBins(meta.model.bins) if meta.model.bins is not None else None
+        self.bins = meta.model.orientation_bins()  # a pruned head's kept bins
 
     def raw(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pos, ori = self.session.run(["pos", "ori"], {"image": np.ascontiguousarray(x, dtype=np.float32)})

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from murso_edge.data.augment import augment
+from murso_edge.data.augment import AugmentSpec, augment
 from murso_edge.data.geometry import Camera
 from murso_edge.data.preprocess import to_input
 from murso_edge.data.synthetic import SyntheticDataset
@@ -41,27 +41,33 @@ from murso_edge.train.recipe import TrainRecipe
 class TrainStream(Dataset):
     """Index i -> (input tensor, q, t) of the i-th training image, augmented with an RNG seeded by (seed, i)."""
 
-    def __init__(self, recipe: TrainRecipe, pre: Preprocessing, base: Any, base_camera: Camera) -> None:
-        self.recipe, self.pre, self.base, self.cam = recipe, pre, base, base_camera
+    def __init__(
+        self, seed: int, length: int, augment_spec: AugmentSpec, pre: Preprocessing, base: Any, base_camera: Camera
+    ) -> None:
+        self.seed, self.length, self.spec = seed, length, augment_spec
+        self.pre, self.base, self.cam = pre, base, base_camera
+
+    @classmethod
+    def from_recipe(cls, recipe: TrainRecipe, pre: Preprocessing, base: Any, base_camera: Camera) -> TrainStream:
+        return cls(recipe.seed, recipe.total_images, recipe.data.augment, pre, base, base_camera)
 
     def __len__(self) -> int:
-        return self.recipe.total_images
+        return self.length
 
     def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        r = self.recipe
         if isinstance(self.base, SyntheticDataset):
             s = self.base[i]
         else:  # a finite labelled dataset: a fresh seeded permutation each pass
             n = len(self.base)
-            perm = np.random.default_rng([r.seed, i // n]).permutation(n)
+            perm = np.random.default_rng([self.seed, i // n]).permutation(n)
             s = self.base[int(perm[i % n])]
         img, cam = s.image, self.cam
         if img.shape[:2] != (self.pre.input_height, self.pre.input_width):
             # shrink full frames first (intrinsics scaled with them): augmenting 1920x1200 would cost 100x more
             img = _shrink(img, self.pre.input_width, self.pre.input_height)
             cam = cam.resized(self.pre.input_width, self.pre.input_height)
-        rng = np.random.default_rng([r.seed, i, 7])
-        img, q, t = augment(img, s.q, s.t, cam, r.data.augment, rng)
+        rng = np.random.default_rng([self.seed, i, 7])
+        img, q, t = augment(img, s.q, s.t, cam, self.spec, rng)
         return (
             torch.from_numpy(to_input(img, self.pre)),
             torch.from_numpy(np.asarray(q, np.float32)),
@@ -90,7 +96,7 @@ def lr_at(recipe: TrainRecipe, images_seen: int) -> float:
     return o.lr * (o.min_lr_ratio + (1 - o.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * prog)))
 
 
-def _worker_init(_: int) -> None:
+def worker_init(_: int) -> None:
     import cv2
 
     cv2.setNumThreads(1)
@@ -200,7 +206,7 @@ def train(
     )
     state = fit(
         model,
-        TrainStream(recipe, pre, train_base, cam),
+        TrainStream.from_recipe(recipe, pre, train_base, cam),
         opt,
         lambda seen: lr_at(recipe, seen),
         head=model.config,
@@ -215,7 +221,7 @@ def train(
         workers=recipe.data.workers,
         device=device,
         memory_format=mem,
-        worker_init=_worker_init,
+        worker_init=worker_init,
     )
     if state.images_seen >= recipe.total_images:
         meta.training = _training_meta(recipe, state)

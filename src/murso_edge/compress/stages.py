@@ -1,0 +1,113 @@
+"""The post-training stages of recipe v2: ``fold_bn``, ``equalize``, ``bias_correction`` (model -> model) and
+``ptq`` (model -> an int8 ONNX QDQ candidate, measured by the runner in onnxruntime).
+
+Each is configured by one typed object, which is exactly what the recipe's ``stages:`` entry parses into.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import onnx
+import torch
+from pydantic import Field
+from tqdm import tqdm
+
+from murso_edge.compress.bias_correction import correct_bias
+from murso_edge.compress.calibration import PoseCalibrationReader
+from murso_edge.compress.equalize import equalize, range_spread
+from murso_edge.compress.fold import fold_batchnorm
+from murso_edge.compress.ptq import quantize_int8
+from murso_edge.compress.recipe import ActivationSettings, CalibrationSettings, WeightSettings
+from murso_edge.export.artifacts import artifact_filename
+from murso_edge.export.onnx_graph import export_onnx, get_meta, prune_unused, save_onnx_atomic, set_meta
+from murso_edge.model.ursonet import MobileURSONet
+from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
+
+
+class FoldBnSettings(StageSettings):
+    """Fold every Conv -> BatchNorm pair (exact in eval mode): the first step of every int8 path."""
+
+    kind: Literal["fold_bn"] = "fold_bn"
+
+
+class EqualizeSettings(StageSettings):
+    """Cross-layer equalisation (Nagel et al. 2019) over depthwise-separable pairs; turns ReLU6 into ReLU."""
+
+    kind: Literal["equalize"] = "equalize"
+    iterations: int = Field(20, ge=1)
+
+
+class BiasCorrectionSettings(StageSettings):
+    """Empirical bias correction against the int8 weight rounding that the following ``ptq`` applies."""
+
+    kind: Literal["bias_correction"] = "bias_correction"
+    per_channel: bool = True  # must match the ptq stage's weights.per_channel
+    batch_size: int = Field(16, ge=1)
+
+
+class PtqSettings(StageSettings):
+    """onnxruntime static quantization of the working model to a QDQ int8 candidate (``model_<name>.onnx``)."""
+
+    kind: Literal["ptq"] = "ptq"
+    weights: WeightSettings = WeightSettings()
+    activations: ActivationSettings = ActivationSettings()
+    calibration: CalibrationSettings = CalibrationSettings()
+    power_of_two: bool = False  # round every Q/DQ scale to a power of two afterwards (DPU-style fixed point)
+    float_head_outputs: bool = True  # int8 head Gemms with float outputs (no 8-bit step on the pose)
+    keep_float: list[str] = []  # module paths or glob patterns (e.g. "ori.*", "features.0.0")
+    opset: int = Field(17, ge=13, le=21)
+
+
+def run_fold_bn(cfg: FoldBnSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
+    folded = fold_batchnorm(model)
+    return StageOutcome(model=folded, details={"depthwise_range_spread": range_spread(folded)})
+
+
+def run_equalize(cfg: EqualizeSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
+    out = equalize(model, cfg.iterations)
+    return StageOutcome(model=out, details={"depthwise_range_spread": range_spread(out), "iterations": cfg.iterations})
+
+
+def run_bias_correction(cfg: BiasCorrectionSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
+    batches = (torch.from_numpy(x) for x in ctx.calibration_arrays(cfg.batch_size, "bias_correction"))
+    out = correct_bias(model, batches, per_channel=cfg.per_channel)
+    return StageOutcome(model=out, details={"per_channel": cfg.per_channel})
+
+
+def run_ptq(cfg: PtqSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
+    name = ctx.claim_name(cfg.name or "int8")
+    cal_data = ctx.require_calibration("ptq")
+    meta = dataclasses.replace(ctx.meta, model=model.config)
+    out_path = ctx.stage_dir / artifact_filename(name)
+    src_path = ctx.stage_dir / f".{name}.prepared_fp32.onnx"
+    save_onnx_atomic(prune_unused(export_onnx(model, meta, cfg.opset)), src_path)
+    bar = tqdm(total=len(cal_data), desc=f"calibrate {name}", unit="img", leave=False, disable=None)
+    try:
+        keep = quantize_int8(
+            src_path, out_path, PoseCalibrationReader(cal_data, ctx.pre, cfg.calibration.batch_size, bar), cfg
+        )
+    finally:
+        bar.close()
+        src_path.unlink(missing_ok=True)
+    proto = prune_unused(onnx.load(str(out_path)))
+    if get_meta(proto) is None:
+        set_meta(proto, meta)
+    details: dict = {"keep_float_nodes": keep}
+    if cfg.power_of_two:
+        from murso_edge.qat.pow2 import round_qdq_scales_pow2
+
+        proto, details["power_of_two"] = round_qdq_scales_pow2(proto)
+    save_onnx_atomic(proto, out_path)
+    scheme = {
+        "engine": "onnxruntime.quantization (static, QDQ)",
+        "weights": "per-channel" if cfg.weights.per_channel else "per-tensor",
+        "activations": f"{cfg.activations.dtype} {'symmetric' if cfg.activations.symmetric else 'asymmetric'}",
+        "calibration": cfg.calibration.method,
+        "power_of_two": cfg.power_of_two,
+        "keep_float": cfg.keep_float,
+    }
+    return StageOutcome(
+        model=model, candidates=[Candidate(name, "int8", out_path, scheme)], details=details, changed=False
+    )

@@ -1,0 +1,122 @@
+"""Report v2 (``report.json`` and ``report.md``): the same figures, for scripts and for people.
+
+``format_version: 2``: ``baseline`` (the input float model), ``stages`` (after each stage: parameters, bytes, ESA
+where the stage changed the model), ``candidates`` (every artifact: precision, file, sha256, onnxruntime metrics,
+degradation against the baseline), ``final`` (the candidate gate and export take by default). The final
+candidate's metric keys (``esa``, ``e_q_deg``, ``e_t_rel``, ``e_t_m``, ``n_images``) and ``degradation.esa_rel``
+sit at the top level, as in report v1; v1's ``float``, ``float_onnx``, ``int8`` sections are kept.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from murso_edge.export.artifacts import REPORT_JSON, REPORT_MD
+
+REPORT_FORMAT = "murso-edge-report"
+REPORT_VERSION = 2
+METRIC_KEYS = ("esa", "e_q_deg", "e_q_deg_median", "e_t_rel", "e_t_m", "n_images")
+
+
+def metrics_of(res: dict[str, Any]) -> dict[str, Any]:
+    """The report's metric block from an :func:`murso_edge.evaluate.score_predictions` result."""
+    out = {k: res[k] for k in METRIC_KEYS}
+    for k in METRIC_KEYS[:-1]:
+        if not math.isfinite(out[k]):
+            raise ValueError(f"metric {k} is not finite ({out[k]}): refusing to report it")
+    out["by_distance"] = res["by_distance"]
+    return out
+
+
+def degradation(m: dict[str, Any], base: dict[str, Any]) -> dict[str, float]:
+    return {
+        "esa_rel": (m["esa"] - base["esa"]) / base["esa"],
+        "esa_abs": m["esa"] - base["esa"],
+        "e_q_deg_abs": m["e_q_deg"] - base["e_q_deg"],
+        "e_t_rel_abs": m["e_t_rel"] - base["e_t_rel"],
+    }
+
+
+def _row(name: str, m: dict[str, Any], extra: str = "") -> str:
+    return (
+        f"| {name} | {m['esa']:.5f} | {m['e_q_deg']:.3f} | {m['e_q_deg_median']:.3f} | {m['e_t_rel']:.5f} "
+        f"| {m['e_t_m']:.4f} | {m['n_images']} |{extra}"
+    )
+
+
+def render_markdown(r: dict[str, Any]) -> str:
+    lines = [
+        f"# Compression report: {r['recipe']['name']}",
+        "",
+        f"Model `{r['model']['path']}` (bins {r['model']['bins']}, input {r['model']['input_size'][0]}x"
+        f"{r['model']['input_size'][1]}), evaluated on `{r['data']['eval']}` ({r['data']['n_images']} images); "
+        f"calibration `{r['data']['calibration']}` ({r['data']['calibration_images']} images). "
+        f"Stages: {' -> '.join(s['name'] for s in r['stages'])}. Final candidate: `{r['final']}`.",
+        "",
+        "## Stages (torch, after each stage)",
+        "",
+        "| # | stage | parameters | bytes (fp32) | ESA | e_q mean (deg) | e_t (rel) | seconds | candidates |",
+        "|---|---|---|---|---|---|---|---|---|",
+        f"| - | baseline (input model) | {r['params']['count']:,} | {4 * r['params']['count']:,} | "
+        f"{r['baseline']['esa']:.5f} | {r['baseline']['e_q_deg']:.3f} | {r['baseline']['e_t_rel']:.5f} | | |",
+    ]
+    for s in r["stages"]:
+        m = s["metrics"]
+        figs = f"{m['esa']:.5f} | {m['e_q_deg']:.3f} | {m['e_t_rel']:.5f}" if m else "(unchanged) | | "
+        lines.append(
+            f"| {s['index']} | {s['name']} | {s['params']:,} | {s['param_bytes']:,} | {figs} | {s['seconds']} "
+            f"| {', '.join(s['candidates'])} |"
+        )
+    lines += [
+        "",
+        "## Candidates (onnxruntime, same images, same decoding)",
+        "",
+        "| candidate | precision | ESA | e_q mean (deg) | e_q median (deg) | e_t (rel) | e_t (m) | images "
+        "| ESA vs baseline | parameter bytes | file bytes | latency (ms) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in r["candidates"].values():
+        lines.append(
+            _row(
+                f"`{c['name']}`" + (" (final)" if c["name"] == r["final"] else ""),
+                c["metrics"],
+                f" {100 * c['degradation']['esa_rel']:+.3f} % | {c['param_bytes']:,} | {c['bytes']:,} "
+                f"| {c['latency_ms']:.2f} |",
+            ).replace(f"| `{c['name']}`", f"| `{c['name']}` | {c['precision']}", 1)
+        )
+    parity = [c for c in r["candidates"].values() if "parity_esa_rel" in c]
+    if parity:
+        lines += [
+            "",
+            "Torch (fake-quant) vs onnxruntime: "
+            + "; ".join(
+                f"`{c['name']}` {c['torch_metrics']['esa']:.5f} vs {c['metrics']['esa']:.5f} "
+                f"({100 * c['parity_esa_rel']:+.3f} %)"
+                for c in parity
+            ),
+        ]
+    d = r["degradation"]
+    lines += [
+        "",
+        f"**Final candidate `{r['final']}`: ESA {r['esa']:.5f}, degradation {100 * d['esa_rel']:+.3f} % relative "
+        f"({d['esa_abs']:+.5f} absolute)**; e_q {d['e_q_deg_abs']:+.3f} deg, e_t {d['e_t_rel_abs']:+.5f}.",
+        "",
+        "Files: " + ", ".join(f"`{n}` sha256 `{f['sha256'][:16]}...`" for n, f in r["files"].items()),
+        "",
+        f"Latency: this machine, onnxruntime CPU, batch 1, {r['latency_ms']['threads']} thread(s), median of "
+        f"{r['latency_ms']['runs']} interleaved runs; not a board figure.",
+        "",
+        "## Versions",
+        "",
+        ", ".join(f"{k} {v}" for k, v in r["versions"].items()),
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_reports(folder: Path, report: dict[str, Any]) -> None:
+    (folder / REPORT_JSON).write_text(json.dumps(report, indent=2) + "\n")
+    (folder / REPORT_MD).write_text(render_markdown(report))

@@ -1,0 +1,213 @@
+"""Run a recipe v2: the stages in order, every artifact measured where it is deployed (onnxruntime), report v2.
+
+The runner owns the judging: the input float model is scored once (``baseline``); after each stage that changes
+the working model the runner scores it in torch; every candidate an artifact stage writes, and the final float
+model exported as the ``fp32`` candidate, is scored in onnxruntime on the same images with the same decoding,
+and timed interleaved. Everything is written into a staging folder that replaces the output only when the whole
+run succeeded (``murso_edge.io.staged_dir``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import torch
+
+from murso_edge.compress.calibration import CalibrationSet
+from murso_edge.config import load_config
+from murso_edge.data.sources import open_dataset
+from murso_edge.errors import UserError
+from murso_edge.evaluate import evaluate_predictor, torch_predictor
+from murso_edge.export.artifacts import (
+    FP32_CANDIDATE,
+    artifact_filename,
+    file_record,
+    initializer_bytes,
+    versions,
+)
+from murso_edge.export.onnx_graph import export_onnx, prune_unused, save_onnx_atomic
+from murso_edge.io import staged_dir
+from murso_edge.model.checkpoint import load_checkpoint
+from murso_edge.model.ursonet import MobileURSONet, count_parameters
+from murso_edge.pipeline.base import Candidate, StageContext
+from murso_edge.pipeline.recipe import Recipe, input_paths
+from murso_edge.pipeline.registry import stage_function
+from murso_edge.pipeline.report import REPORT_FORMAT, REPORT_VERSION, degradation, metrics_of, write_reports
+from murso_edge.runtime.ort import OrtPosePredictor, make_session
+from murso_edge.runtime.timing import time_interleaved
+
+MAX_CALIBRATION_IMAGES = 100_000
+
+
+def load_calibration(path: str) -> CalibrationSet:
+    cs = load_config(CalibrationSet, path)
+    if cs.size == 0:
+        raise UserError(f"{path}: calibration set is empty (0 images)")
+    if cs.size > MAX_CALIBRATION_IMAGES:
+        raise UserError(f"{path}: field 'n': {cs.size:,} calibration images is more than {MAX_CALIBRATION_IMAGES:,}")
+    return cs
+
+
+def _param_bytes_fp32(model: torch.nn.Module) -> int:
+    return sum(p.numel() * p.element_size() for p in model.parameters())
+
+
+def run_recipe(recipe: Recipe, recipe_path: Path | str | None = None) -> dict[str, Any]:
+    """Run every stage and return report v2 (also written to ``<output>/report.json`` and ``report.md``)."""
+    torch.manual_seed(recipe.seed)
+    np.random.seed(recipe.seed)
+    cal_set = load_calibration(recipe.calibration) if recipe.calibration else None
+    model, meta = load_checkpoint(recipe.model.path, recipe.model.bins)
+    eval_data = open_dataset(recipe.eval.data, recipe.eval.split, meta, recipe.eval.n)
+    cal_data = cal_set.dataset(meta) if cal_set is not None else None
+    with staged_dir(recipe.output, inputs=input_paths(recipe, recipe_path)) as stage:
+        report = _run_in(stage, recipe, model, meta, eval_data, cal_data)
+        write_reports(stage, report)
+    return report
+
+
+def _run_in(stage: Path, recipe: Recipe, model: MobileURSONet, meta, eval_data, cal_data) -> dict[str, Any]:
+    pre, bs = meta.preprocessing, recipe.eval.batch_size
+
+    def evaluate_torch(m: torch.nn.Module, label: str) -> dict[str, Any]:
+        res, _ = evaluate_predictor(torch_predictor(m), eval_data, pre, bs, progress=f"evaluate {label}")
+        return metrics_of(res)
+
+    def evaluate_onnx(path: Path, label: str) -> dict[str, Any]:
+        res, _ = evaluate_predictor(OrtPosePredictor(path), eval_data, pre, bs, progress=f"evaluate {label}")
+        return metrics_of(res)
+
+    baseline_model = model
+    baseline = evaluate_torch(model, "float")
+    ctx = StageContext(
+        meta=meta,
+        seed=recipe.seed,
+        stage_dir=stage,
+        baseline=baseline_model,
+        eval_data=eval_data,
+        eval_batch_size=bs,
+        calibration_data=cal_data,
+        calibration_source=recipe.calibration,
+        evaluate_torch=evaluate_torch,
+        evaluate_onnx=evaluate_onnx,
+    )
+    ctx.claim_name(FP32_CANDIDATE)
+    working = model
+    stages: list[dict[str, Any]] = []
+    candidates: list[tuple[Candidate, int]] = []
+    for i, cfg in enumerate(recipe.stages):
+        t0 = time.time()
+        outcome = stage_function(cfg.kind)(cfg, working, ctx)
+        working = outcome.model
+        entry: dict[str, Any] = {
+            "index": i,
+            "kind": cfg.kind,
+            "name": cfg.name or cfg.kind,
+            "params": count_parameters(working),
+            "param_bytes": _param_bytes_fp32(working),
+            "precision": "fp32",
+            "seconds": None,
+            "metrics": evaluate_torch(working, f"after {cfg.kind}") if outcome.changed else None,
+            "candidates": [c.name for c in outcome.candidates],
+            "details": outcome.details,
+        }
+        entry["seconds"] = round(time.time() - t0, 2)
+        stages.append(entry)
+        candidates += [(c, i) for c in outcome.candidates]
+
+    fp32_path = stage / artifact_filename(FP32_CANDIDATE)
+    fp32_meta = dataclasses.replace(meta, model=working.config)
+    opset = next((c.opset for c in recipe.stages if c.kind == "ptq"), 17)
+    save_onnx_atomic(prune_unused(export_onnx(working, fp32_meta, opset)), fp32_path)
+    fp32 = Candidate(FP32_CANDIDATE, "fp32", fp32_path, {"engine": "torch.onnx (TorchScript) export, float32"})
+    all_cands = [(fp32, len(recipe.stages) - 1), *candidates]
+    final = candidates[-1][0].name if candidates else FP32_CANDIDATE
+
+    lat = recipe.latency
+    x1 = np.zeros((1, 3, pre.input_height, pre.input_width), np.float32)
+    sessions = {c.name: make_session(c.path, lat.threads) for c, _ in all_cands}
+    timings = time_interleaved(
+        {k: (lambda s=s: s.run(None, {"image": x1})) for k, s in sessions.items()}, lat.runs, lat.warmup
+    )
+    cand_report: dict[str, Any] = {}
+    for c, idx in all_cands:
+        m = evaluate_onnx(c.path, f"{c.name} onnx")
+        proto = onnx.load(str(c.path))
+        entry = {
+            "name": c.name,
+            "precision": c.precision,
+            "stage": idx,
+            "file": c.path.name,
+            **file_record(c.path),
+            "param_bytes": initializer_bytes(proto),
+            "metrics": m,
+            "degradation": degradation(m, baseline),
+            "latency_ms": timings[c.name]["median_ms"],
+            "scheme": c.scheme,
+        }
+        if c.torch_metrics is not None:
+            entry["torch_metrics"] = c.torch_metrics
+            entry["parity_esa_rel"] = (m["esa"] - c.torch_metrics["esa"]) / c.torch_metrics["esa"]
+        cand_report[c.name] = entry
+    return _assemble(recipe, meta, model, eval_data, cal_data, baseline, stages, cand_report, final, timings)
+
+
+def _assemble(recipe, meta, model, eval_data, cal_data, baseline, stages, cands, final, timings) -> dict[str, Any]:
+    pre, lat = meta.preprocessing, recipe.latency
+    fin = cands[final]
+    int8 = cands.get("int8") or next((c for c in cands.values() if c["precision"] == "int8"), None)
+    fp32 = cands[FP32_CANDIDATE]
+    report: dict[str, Any] = {
+        "format": REPORT_FORMAT,
+        "format_version": REPORT_VERSION,
+        "recipe": recipe.model_dump(mode="json"),
+        "model": {
+            "path": recipe.model.path,
+            "bins": meta.model.bins,
+            "input_size": [pre.input_width, pre.input_height],
+            "position_encoding": meta.model.position_encoding,
+        },
+        "data": {
+            "eval": f"{recipe.eval.data}:{recipe.eval.split}",
+            "eval_n": recipe.eval.n,
+            "n_images": baseline["n_images"],
+            "calibration": recipe.calibration,
+            "calibration_images": len(cal_data) if cal_data is not None else 0,
+        },
+        "baseline": baseline,
+        "stages": stages,
+        "candidates": cands,
+        "final": final,
+        # the final candidate's figures at the top level, under the keys users' scripts read
+        **{k: fin["metrics"][k] for k in ("esa", "e_q_deg", "e_q_deg_median", "e_t_rel", "e_t_m", "n_images")},
+        "degradation": fin["degradation"],
+        # report v1 sections, kept for existing scripts: float = baseline, float_onnx = fp32 candidate
+        "float": baseline,
+        "float_onnx": fp32["metrics"],
+        "params": {
+            "count": count_parameters(model),
+            "bytes_fp32": fp32["param_bytes"],
+            **({"bytes_int8": int8["param_bytes"]} if int8 else {}),
+        },
+        "files": {c["file"]: {"bytes": c["bytes"], "sha256": c["sha256"]} for c in cands.values()},
+        "latency_ms": {
+            **{f"{name}_ort": c["latency_ms"] for name, c in cands.items()},
+            "threads": lat.threads,
+            "batch": 1,
+            "runs": lat.runs,
+            "statistic": "median",
+            "machine": platform.processor() or platform.machine(),
+            "detail": timings,
+        },
+        "versions": versions(),
+    }
+    if int8 is not None:
+        report["int8"] = int8["metrics"]
+        report["latency_ms"]["ratio_int8_fp32"] = int8["latency_ms"] / fp32["latency_ms"]
+    return report

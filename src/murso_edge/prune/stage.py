@@ -1,0 +1,181 @@
+"""The pruning stages of recipe v2: ``prune_bins``, ``prune_features``, ``low_rank`` (model in -> smaller model out).
+
+Each returns a new dense MobileURSONet whose ``config`` describes its pruned shape (no masks), so checkpoints,
+ONNX export and every decoder work on it unchanged; the input model is never modified (it may be the baseline).
+Register with ``STAGES``: kind -> (settings class, run function).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import Field, model_validator
+
+from murso_edge.model.ursonet import MobileURSONet, count_parameters
+from murso_edge.pipeline.base import StageContext, StageOutcome, StageSettings
+from murso_edge.prune.bins import bin_mass, keep_outputs, redundant_outputs, select_outputs
+from murso_edge.prune.features import prune_features
+from murso_edge.prune.head import ori_logits, pooled_features
+from murso_edge.prune.importance import DATA_FREE, FeatureImportance, feature_importance
+from murso_edge.prune.low_rank import FeatureStats, choose_rank, factor_head, head_parameters, singular_values
+
+
+def _exactly_one(obj: StageSettings, names: tuple[str, ...]) -> None:
+    given = [n for n in names if getattr(obj, n) is not None]
+    if len(given) != 1:
+        raise ValueError(f"give exactly one of {', '.join(names)} (got {', '.join(given) or 'none'})")
+
+
+class PruneBinsSettings(StageSettings):
+    """Delete orientation bins: the redundant ones (``redundant``), then those below ``min_mass`` mean probability
+    on the calibration images, or all but the ``keep_top`` most probable."""
+
+    kind: Literal["prune_bins"] = "prune_bins"
+    redundant: bool = True
+    min_mass: float | None = Field(None, gt=0, lt=1)
+    keep_top: int | None = Field(None, ge=1)
+    batch_size: int = Field(32, ge=1)
+
+    @model_validator(mode="after")
+    def _one_rule(self) -> PruneBinsSettings:
+        if self.min_mass is not None and self.keep_top is not None:
+            raise ValueError("give min_mass or keep_top, not both")
+        if not self.redundant and self.min_mass is None and self.keep_top is None:
+            raise ValueError("nothing to prune: set redundant, min_mass or keep_top")
+        return self
+
+
+class PruneFeaturesSettings(StageSettings):
+    """Keep ``keep`` head inputs (or the fraction ``ratio`` of them) by ``importance``, deleting the rest from the
+    backbone's last conv and BatchNorm and from both heads; ``compensate_mean`` folds the deleted features'
+    calibration means into the heads' biases."""
+
+    kind: Literal["prune_features"] = "prune_features"
+    keep: int | None = Field(None, ge=1)
+    ratio: float | None = Field(None, gt=0, le=1)  # fraction of the head inputs KEPT
+    importance: FeatureImportance = "variance"
+    compensate_mean: bool = True
+    pos_weight: float = Field(1.0, ge=0)
+    batch_size: int = Field(32, ge=1)
+
+    @model_validator(mode="after")
+    def _one_amount(self) -> PruneFeaturesSettings:
+        _exactly_one(self, ("keep", "ratio"))
+        return self
+
+    @property
+    def needs_calibration(self) -> bool:
+        return self.compensate_mean or self.importance not in DATA_FREE
+
+
+class LowRankSettings(StageSettings):
+    """Factor the orientation head to rank r by truncated SVD; r from ``rank``, ``ratio`` (of min(F, K)),
+    ``energy`` (fraction of the squared singular values) or ``param_budget`` (head parameters). ``whiten`` takes the
+    SVD of the head weighted by the calibration features' covariance (minimises the logit error on them)."""
+
+    kind: Literal["low_rank"] = "low_rank"
+    rank: int | None = Field(None, ge=1)
+    ratio: float | None = Field(None, gt=0, le=1)
+    energy: float | None = Field(None, gt=0, le=1)
+    param_budget: int | None = Field(None, ge=1)
+    whiten: bool = True
+    batch_size: int = Field(32, ge=1)
+
+    @model_validator(mode="after")
+    def _one_amount(self) -> LowRankSettings:
+        _exactly_one(self, ("rank", "ratio", "energy", "param_budget"))
+        return self
+
+
+def calibration_features(model: MobileURSONet, ctx: StageContext, stage: str, batch_size: int) -> torch.Tensor:
+    """(N, F) head inputs of the run's calibration images."""
+    return pooled_features(model, (torch.from_numpy(x) for x in ctx.calibration_arrays(batch_size, stage)))
+
+
+def _calibration_labels(ctx: StageContext, stage: str) -> tuple[torch.Tensor, torch.Tensor]:
+    data = ctx.require_calibration(stage)
+    samples = [data[i] for i in range(len(data))]
+    if any(s.q is None or s.t is None for s in samples):
+        from murso_edge.errors import UserError
+
+        raise UserError(f"stage '{stage}': importance 'taylor' needs labelled calibration images")
+    return torch.from_numpy(np.stack([s.q for s in samples])), torch.from_numpy(np.stack([s.t for s in samples]))
+
+
+def _sizes(before: MobileURSONet, after: MobileURSONet) -> dict[str, Any]:
+    return {
+        "parameters_before": count_parameters(before),
+        "parameters_after": count_parameters(after),
+        "parameters_removed": count_parameters(before) - count_parameters(after),
+        "config": {k: v for k, v in asdict(after.config).items() if k != "kept_bins"},
+    }
+
+
+def run_prune_bins(cfg: PruneBinsSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
+    """Delete redundant and/or low-mass bins; details give the deleted bins' mean probability on calibration."""
+    feats = None
+    if ctx.calibration_data is not None or cfg.min_mass is not None or cfg.keep_top is not None:
+        feats = calibration_features(model, ctx, "prune_bins", cfg.batch_size)
+    keep = select_outputs(model, redundant=cfg.redundant, min_mass=cfg.min_mass, keep_top=cfg.keep_top, feats=feats)
+    pruned = keep_outputs(model, keep)
+    details = _sizes(model, pruned)
+    details |= {
+        "bins_before": model.config.ori_outputs,
+        "bins_kept": int(keep.size),
+        "redundant_deleted": int(redundant_outputs(model).sum()) if cfg.redundant else 0,
+    }
+    if feats is not None:
+        # probability the deleted bins held in the unpruned softmax: what renormalisation hands to the others
+        mass = bin_mass(model, feats)
+        details["deleted_mass"] = float(1.0 - mass[keep].sum())
+        top_before = ori_logits(model, feats).argmax(1).numpy()
+        details["argmax_in_kept"] = float(np.isin(top_before, keep).mean())
+    return StageOutcome(model=pruned, details=details)
+
+
+def run_prune_features(cfg: PruneFeaturesSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
+    """Delete the least important head inputs with the backbone channels and head columns that carry them."""
+    n = model.num_features
+    keep_n = cfg.keep if cfg.keep is not None else max(1, round(cfg.ratio * n))
+    if keep_n > n:
+        raise ValueError(f"prune_features: keep={keep_n} exceeds the model's {n} head inputs")
+    feats = q = t = None
+    if cfg.needs_calibration:
+        feats = calibration_features(model, ctx, "prune_features", cfg.batch_size)
+    if cfg.importance == "taylor":
+        q, t = _calibration_labels(ctx, "prune_features")
+    score = feature_importance(model, cfg.importance, feats, q, t, cfg.pos_weight)
+    keep = np.sort(np.argsort(-score, kind="stable")[:keep_n])
+    mean = feats.mean(0) if (cfg.compensate_mean and feats is not None) else None
+    pruned = prune_features(model, keep, mean)
+    details = _sizes(model, pruned) | {"features_before": n, "features_kept": int(keep_n)}
+    return StageOutcome(model=pruned, details=details)
+
+
+def run_low_rank(cfg: LowRankSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
+    """Factor the orientation head by (whitened) truncated SVD at the rank the settings ask for."""
+    stats = FeatureStats.of(calibration_features(model, ctx, "low_rank", cfg.batch_size)) if cfg.whiten else None
+    svals = singular_values(model, stats)
+    f, k = model.num_features, model.config.ori_outputs
+    r = choose_rank(svals, f, k, rank=cfg.rank, ratio=cfg.ratio, energy=cfg.energy, param_budget=cfg.param_budget)
+    pruned = factor_head(model, r, stats)
+    energy = float((svals[:r] ** 2).sum() / (svals**2).sum())
+    details = _sizes(model, pruned) | {
+        "rank": r,
+        "energy_kept": energy,
+        "head_parameters_before": head_parameters(f, k, model.config.ori_rank),
+        "head_parameters_after": head_parameters(f, k, r),
+    }
+    return StageOutcome(model=pruned, details=details)
+
+
+StageFn = Callable[[Any, MobileURSONet, StageContext], StageOutcome]
+STAGES: dict[str, tuple[type[StageSettings], StageFn]] = {
+    "prune_bins": (PruneBinsSettings, run_prune_bins),
+    "prune_features": (PruneFeaturesSettings, run_prune_features),
+    "low_rank": (LowRankSettings, run_low_rank),
+}

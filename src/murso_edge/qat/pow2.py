@@ -1,0 +1,179 @@
+"""Power-of-two scales for a PTQ QDQ model: the PTQ twin of the pow2 QAT scheme, from onnxruntime's calibration.
+
+An accelerator with shift-based requantisation (AMD's DPU) needs every scale 2^k. onnxruntime's calibrator gives
+arbitrary scales; this rewrites them on the ``onnx.ModelProto``, consistently:
+
+- **activations** (QuantizeLinear / DequantizeLinear pairs sharing one scale initializer): s' = 2^ceil(log2 s) by
+  default ("up": the calibrated range still fits, so nothing new clips; at most one bit of resolution is lost),
+  or to the nearest power in log2 ("nearest"). An asymmetric (uint8) zero point is recomputed so the range's
+  lower end stays where it was: z' = round(z s / s').
+- **weights** (DequantizeLinear of an int8 initializer): the scale is rounded the same way and the stored integers
+  are re-quantized from the float weights they encode, w' = clip(round((w - z) s / s'), -127, 127).
+- **biases** (DequantizeLinear of an int32 initializer): the scale must stay s_in' * s_w' (the accumulator's
+  scale, a power of two again), so it is recomputed from the rounded input and weight scales, and the integers
+  re-quantized.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import onnx
+from onnx import numpy_helper
+
+from murso_edge.qat.observers import Pow2Rounding
+
+LAYER_OPS = ("Conv", "Gemm", "MatMul")
+
+
+def pow2_array(scale: np.ndarray, rounding: Pow2Rounding = "up") -> np.ndarray:
+    """Round positive scales to exact powers of two (``np.ldexp`` builds them without rounding error)."""
+    e = np.log2(scale.astype(np.float64))
+    k = np.ceil(e - 1e-9) if rounding == "up" else np.round(e)
+    return np.ldexp(1.0, k.astype(np.int32)).astype(scale.dtype)
+
+
+def _bypass_identities(g: onnx.GraphProto) -> int:
+    """Rewire consumers of Identity nodes to the Identity's input (onnxruntime's quantizer dedups equal biases that
+    way); returns how many were removed. Graph outputs produced by an Identity are kept."""
+    outputs = {o.name for o in g.output}
+    removed = 0
+    for n in [n for n in g.node if n.op_type == "Identity" and n.output[0] not in outputs]:
+        src, dst = n.input[0], n.output[0]
+        for m in g.node:
+            for i, name in enumerate(m.input):
+                if name == dst:
+                    m.input[i] = src
+        g.node.remove(n)
+        removed += 1
+    return removed
+
+
+def _unshare_biases(g: onnx.GraphProto) -> int:
+    """Give every layer its own bias DequantizeLinear: a bias shared by several layers (equal biases deduplicated by
+    the quantizer) needs one scale per layer once scales are rounded. Returns how many copies were made."""
+    inits = {i.name: i for i in g.initializer}
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for n in g.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    copies = 0
+    for dq in [n for n in g.node if n.op_type == "DequantizeLinear" and n.input[0] in inits]:
+        if inits[dq.input[0]].data_type != onnx.TensorProto.INT32:
+            continue
+        layers = [c for c in consumers.get(dq.output[0], []) if c.op_type in LAYER_OPS]
+        for k, layer in enumerate(layers[1:], start=1):
+            names = [f"{i}_copy{k}" for i in dq.input]
+            for src, dst in zip(dq.input, names):
+                t = onnx.TensorProto()
+                t.CopyFrom(inits[src])
+                t.name = dst
+                g.initializer.append(t)
+            out = f"{dq.output[0]}_copy{k}"
+            at = list(g.node).index(dq) + 1  # keep the graph topologically sorted
+            g.node.insert(at, onnx.helper.make_node("DequantizeLinear", names, [out], name=f"{dq.name}_copy{k}"))
+            layer.input[list(layer.input).index(dq.output[0])] = out
+            copies += 1
+    return copies
+
+
+def round_qdq_scales_pow2(
+    proto: onnx.ModelProto, rounding: Pow2Rounding = "up"
+) -> tuple[onnx.ModelProto, dict[str, Any]]:
+    """Rewrite every Q/DQ scale of ``proto`` (in place) to a power of two; returns ``proto`` and counts of what
+    was rewritten.
+
+    Example::
+
+        >>> proto, counts = round_qdq_scales_pow2(onnx.load("out/int8/model_int8.onnx"))  # doctest: +SKIP
+        >>> counts                                                                          # doctest: +SKIP
+        {'activations': 65, 'weights': 54, 'biases': 54, 'identities_removed': 39, 'rounding': 'up'}
+    """
+    g = proto.graph
+    removed = _bypass_identities(g)
+    _unshare_biases(g)
+    inits = {i.name: i for i in g.initializer}
+    producer = {o: n for n in g.node for o in n.output}
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for n in g.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+
+    def arr(name: str) -> np.ndarray:
+        if name not in inits:
+            raise ValueError(f"scale or zero point {name!r} is not an initializer; cannot rewrite it")
+        return numpy_helper.to_array(inits[name])
+
+    def put(name: str, value: np.ndarray) -> None:
+        inits[name].CopyFrom(numpy_helper.from_array(value, name))
+
+    qdq = [n for n in g.node if n.op_type in ("QuantizeLinear", "DequantizeLinear")]
+    const_dq = [n for n in qdq if n.op_type == "DequantizeLinear" and n.input[0] in inits]
+    # 1. activations: group every Q/DQ by its scale initializer, round once per group
+    act_groups: dict[str, set[str]] = {}
+    const_scales = {n.input[1] for n in const_dq}
+    for n in qdq:
+        if n.input[1] in const_scales:
+            continue
+        act_groups.setdefault(n.input[1], set()).add(n.input[2] if len(n.input) > 2 else "")
+    new_scale: dict[str, np.ndarray] = {}
+    for s_name, zps in act_groups.items():
+        if len(zps) != 1:
+            raise ValueError(f"activation scale {s_name!r} is used with several zero points {sorted(zps)}")
+        s_old = arr(s_name)
+        s_new = pow2_array(s_old, rounding)
+        (z_name,) = zps
+        if z_name:
+            z_old = arr(z_name)
+            info = np.iinfo(z_old.dtype)
+            z_new = np.clip(np.round(z_old.astype(np.float64) * s_old / s_new), info.min, info.max)
+            put(z_name, z_new.astype(z_old.dtype))
+        put(s_name, s_new)
+        new_scale[s_name] = s_new
+    # 2. weights (int8/uint8 constants), then 3. biases (int32 constants, scale = s_in * s_w)
+    n_w = n_b = 0
+    for n in sorted(const_dq, key=lambda d: arr(d.input[0]).dtype == np.int32):
+        q_name, s_name = n.input[0], n.input[1]
+        z_name = n.input[2] if len(n.input) > 2 else None
+        q_old, s_old = arr(q_name), arr(s_name)
+        z_old = arr(z_name) if z_name else np.zeros_like(s_old, dtype=q_old.dtype)
+        axis = next((a.i for a in n.attribute if a.name == "axis"), 1)
+        shape = [1] * q_old.ndim
+        if s_old.size > 1:
+            shape[axis] = -1
+        real = (q_old.astype(np.float64) - z_old.reshape(shape)) * s_old.reshape(shape).astype(np.float64)
+        if q_old.dtype == np.int32:
+            s_new = _bias_scale(n, consumers, producer, new_scale, arr)
+            n_b += 1
+            lo, hi = np.iinfo(np.int32).min, np.iinfo(np.int32).max
+        else:
+            s_new = pow2_array(s_old, rounding)
+            n_w += 1
+            lo, hi = (-127, 127) if q_old.dtype == np.int8 else (0, 255)
+        if s_new.size != s_old.size:
+            raise ValueError(f"{s_name!r}: bias scale has {s_old.size} entries, its layer {s_new.size}")
+        s_new = s_new.reshape(s_old.shape)
+        q_new = np.clip(np.round(real / s_new.reshape(shape) + z_old.reshape(shape)), lo, hi).astype(q_old.dtype)
+        put(q_name, q_new)
+        put(s_name, s_new.astype(s_old.dtype))
+        new_scale[s_name] = s_new.astype(s_old.dtype)
+    counts = {"activations": len(act_groups), "weights": n_w, "biases": n_b, "identities_removed": removed}
+    return proto, {**counts, "rounding": rounding}
+
+
+def _bias_scale(dq: onnx.NodeProto, consumers, producer, new_scale: dict[str, np.ndarray], arr) -> np.ndarray:
+    """s_in' * s_w' of the one layer this bias feeds (already rounded scales)."""
+    layers = [c for c in consumers.get(dq.output[0], []) if c.op_type in LAYER_OPS]
+    if len(layers) != 1:
+        raise ValueError(f"bias {dq.input[0]!r} feeds {len(layers)} layers; expected exactly one")
+    layer = layers[0]
+    scales = []
+    for inp in layer.input[:2]:
+        src = producer.get(inp)
+        if src is None or src.op_type != "DequantizeLinear":
+            raise ValueError(f"layer {layer.name!r} has an int32 bias but input {inp!r} is not dequantized")
+        scales.append(new_scale.get(src.input[1], arr(src.input[1])))
+    return (scales[0].reshape(-1)[:1].astype(np.float64) * scales[1].reshape(-1).astype(np.float64)).astype(
+        np.float32
+    )

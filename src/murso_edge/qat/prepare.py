@@ -1,0 +1,138 @@
+"""The QAT verbs on a model: prepare (fold, export, annotate), calibrate, freeze on a schedule, convert.
+
+BatchNorm is folded *before* ``torch.export`` rather than trained with PT2E's fused conv-bn QAT pattern:
+
+- the deployed graph has no BatchNorm: training the folded graph trains exactly the weights and the int32 biases
+  (scale s_in * s_w) that the artifact carries; PT2E's convert-time fold leaves float biases on the convolutions,
+  which onnxruntime and integer accelerators need as int32;
+- QAT here fine-tunes a converged model for hundreds to a few thousand images at batch 16-32 on CPU; batch
+  statistics of so few images are noisier than the running statistics of the 700k-image training run, and a
+  conv-bn pattern whose BatchNorm is frozen (the usual QAT schedule, and the only sound one at this batch size) is
+  mathematically the folded convolution;
+- without BatchNorm or Dropout in the graph there is no train/eval rewrite of the exported model to get wrong:
+  the training forward is the deployed forward, fake quantization included.
+
+Dropout (the orientation head's, p = 0.2) is removed for the same reason: its 1/(1-p) training-time scaling would
+also widen the range the orientation Gemm's input observer learns.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Iterable
+
+import numpy as np
+import torch
+from torch import nn
+from torchao.quantization.pt2e import disable_fake_quant, disable_observer, enable_fake_quant
+from torchao.quantization.pt2e.quantize_pt2e import convert_pt2e, prepare_qat_pt2e
+
+from murso_edge.compress.fold import fold_batchnorm
+from murso_edge.model.ursonet import MobileURSONet, ModelConfig, decode_orientation, decode_position
+from murso_edge.qat.observers import ActivationObserver, end_calibration
+from murso_edge.qat.quantizer import MursoQuantizer
+from murso_edge.qat.scheme import QatScheme
+
+MAX_BATCH = 4096
+
+
+def deployable_float(model: MobileURSONet) -> MobileURSONet:
+    """An eval-mode copy with BatchNorm folded and Dropout removed: the float network the artifact quantizes."""
+    m = fold_batchnorm(model)
+    for module in m.modules():
+        for name, child in module.named_children():
+            if isinstance(child, nn.Dropout):
+                setattr(module, name, nn.Identity())
+    return m.eval()
+
+
+def prepare_qat_model(
+    model: MobileURSONet, scheme: QatScheme, input_hw: tuple[int, int]
+) -> tuple[torch.fx.GraphModule, MursoQuantizer]:
+    """torch.export the deployable float model (dynamic batch) and insert fake quantization per ``scheme``."""
+    float_model = deployable_float(model)
+    h, w = input_hw
+    example = torch.zeros(2, 3, h, w)
+    batch = torch.export.Dim("batch", min=1, max=MAX_BATCH)
+    gm = torch.export.export(float_model, (example,), dynamic_shapes=({0: batch},)).module()
+    quantizer = MursoQuantizer(scheme)
+    prepared = prepare_qat_pt2e(gm, quantizer)
+    return prepared, quantizer
+
+
+@torch.no_grad()
+def calibrate(prepared: torch.fx.GraphModule, batches: Iterable[np.ndarray], ema: float = 0.01) -> int:
+    """Set every observer's range from float activations (fake quantization off, as onnxruntime's MinMax
+    calibrator sees them), then switch activation observers to a moving average with constant ``ema`` for
+    fine-tuning. Returns the number of images seen."""
+    prepared.apply(disable_fake_quant)
+    n = 0
+    for x in batches:
+        prepared(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)))
+        n += len(x)
+    if n == 0:
+        raise ValueError("calibration saw no images")
+    prepared.apply(enable_fake_quant)
+    end_calibration(prepared)
+    for m in prepared.modules():
+        if isinstance(m, ActivationObserver):
+            m.averaging_constant = ema
+    return n
+
+
+def freeze_observers(model: nn.Module) -> None:
+    """Stop every observer: scales and zero points stay as they are, fake quantization goes on."""
+    model.apply(disable_observer)
+
+
+class FreezeObservers:
+    """Training callback: freeze every observer once ``after_images`` images have been seen (ranges first follow
+    the changing weights and activations, then the weights adapt to fixed quantization grids)."""
+
+    def __init__(self, after_images: int) -> None:
+        self.after_images = after_images
+        self.frozen_at: int | None = None
+
+    def on_step(self, model: nn.Module, images_seen: int) -> None:
+        if self.frozen_at is None and images_seen >= self.after_images:
+            freeze_observers(model)
+            self.frozen_at = images_seen
+
+
+def no_mode_switch(model: nn.Module) -> None:
+    """The engine's ``train_mode`` for a prepared graph: nothing to switch (no BatchNorm, no Dropout), and PT2E
+    graphs refuse ``.train()`` / ``.eval()``."""
+
+
+class FakeQuantPose(nn.Module):
+    """A prepared (fake-quantized) graph with the float model's ``predict`` and decoding, for torch evaluation.
+
+    ``train()`` / ``eval()`` only flip this wrapper's flag: the exported graph has no mode-dependent ops, and
+    PT2E graphs raise on ``.eval()``. Observers should be frozen before evaluating (or eval images would move
+    the ranges).
+    """
+
+    def __init__(self, graph: torch.fx.GraphModule, config: ModelConfig) -> None:
+        super().__init__()
+        self.graph = graph
+        self.config = config
+        self.bins = config.orientation_bins()
+
+    def train(self, mode: bool = True) -> FakeQuantPose:
+        self.training = mode
+        return self
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.graph(x)
+
+    @torch.no_grad()
+    def predict(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        pos, ori = self.graph(x)
+        return decode_orientation(ori, self.bins), decode_position(pos, self.config.position_encoding)
+
+
+def convert(prepared: torch.fx.GraphModule) -> torch.fx.GraphModule:
+    """``convert_pt2e`` on a copy (the prepared model stays usable): fake quantizers -> quantize/dequantize ops
+    with their learned scales, weights stored as int8 constants."""
+    freeze_observers(prepared)
+    return convert_pt2e(copy.deepcopy(prepared), fold_quantize=True)

@@ -1,0 +1,61 @@
+"""The int8 scheme a QAT stage trains for: one typed object shared by the quantizer, the PTQ twin and the recipe.
+
+Three schemes matter for this toolkit's targets (docs/qat.md):
+
+- ``per_channel`` weights, uint8 asymmetric activations: what onnxruntime's PTQ ships today (ARM cores);
+- ``per_tensor`` weights, every layer int8 (stem and both heads included): integer accelerators in the fabric;
+- ``per_tensor`` + ``pow2``: every weight and activation scale a power of two, int8 symmetric activations
+  (AMD's DPU: shifts instead of multipliers, one signed 8-bit format everywhere).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, model_validator
+
+from murso_edge.qat.observers import Pow2Rounding
+
+
+class QatScheme(BaseModel):
+    """Where and how the deployed graph is quantized. ``keep_float``: conv/linear module paths (globs) left float."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    weights: Literal["per_channel", "per_tensor"] = "per_channel"
+    activations: Literal["uint8", "int8"] = "uint8"  # uint8: asymmetric; int8: symmetric (zero point 0)
+    pow2: bool = False  # every scale 2^k (weights, activations; biases follow as s_in * s_w)
+    pow2_rounding: Pow2Rounding = "up"
+    keep_float: list[str] = []
+    float_head_outputs: bool = True  # the Gemms' outputs (the pose itself) stay float, as in the PTQ artifact
+
+    @model_validator(mode="after")
+    def _check(self) -> QatScheme:
+        if self.pow2 and self.weights != "per_tensor":
+            raise ValueError("pow2 scales need per_tensor weights (one shift per layer)")
+        return self
+
+    @property
+    def act_dtype(self) -> torch.dtype:
+        return torch.uint8 if self.activations == "uint8" else torch.int8
+
+    @property
+    def act_range(self) -> tuple[int, int]:
+        return (0, 255) if self.activations == "uint8" else (-127, 127)
+
+    @property
+    def every_layer(self) -> bool:
+        """True when no Conv/Gemm may run in float (the accelerator schemes)."""
+        return not self.keep_float
+
+    def describe(self) -> dict[str, object]:
+        """The candidate's ``scheme`` entry in the report."""
+        return {
+            "weights": f"int8 symmetric {self.weights.replace('_', '-')}",
+            "activations": f"{self.activations} {'symmetric' if self.activations == 'int8' else 'asymmetric'}",
+            "pow2_scales": self.pow2,
+            "pow2_rounding": self.pow2_rounding if self.pow2 else None,
+            "keep_float": list(self.keep_float),
+            "float_head_outputs": self.float_head_outputs,
+        }

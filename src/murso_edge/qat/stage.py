@@ -1,0 +1,129 @@
+"""The ``qat`` stage of recipe v2: float model in -> one int8 QDQ candidate trained with fake quantization.
+
+prepare (fold BatchNorm, ``torch.export``, :class:`MursoQuantizer`) -> calibrate (observer ranges from the recipe's
+calibration images, fake quantization off) -> fine-tune through the training engine on on-the-fly synthetic
+images, with distillation from the float baseline by default, observers frozen on the recipe's schedule ->
+``convert_pt2e`` -> ONNX QDQ (``model_<name>.onnx``). The working model is left unchanged (an artifact stage).
+
+The candidate's ``torch_metrics`` are the fake-quantized torch model's scores on the evaluation images, so the
+report can show torch-vs-onnxruntime parity for the same artifact.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import Field, model_validator
+
+from murso_edge.export.artifacts import artifact_filename
+from murso_edge.model.ursonet import MobileURSONet
+from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
+from murso_edge.qat.check import describe_qdq
+from murso_edge.qat.export import export_qdq
+from murso_edge.qat.prepare import (
+    FakeQuantPose,
+    FreezeObservers,
+    calibrate,
+    convert,
+    freeze_observers,
+    no_mode_switch,
+    prepare_qat_model,
+)
+from murso_edge.qat.scheme import QatScheme
+from murso_edge.train.finetune import FitSettings, finetune_model
+
+
+class QatSettings(FitSettings, StageSettings):
+    """A QAT run: the scheme, its calibration, and the fine-tuning (``images``, ``optim``, ``data``, ``distill``
+    from :class:`FitSettings`; distillation from the float baseline is on by default)."""
+
+    kind: Literal["qat"] = "qat"
+    scheme: QatScheme = QatScheme()
+    calibration_images: int | None = Field(None, ge=1)  # None: the recipe's whole calibration set
+    calibration_batch_size: int = Field(16, ge=1)
+    observer_ema: float = Field(0.01, gt=0, le=1)  # moving-average constant of activation ranges while training
+    # None: observers follow the training until its end; N: frozen from N images on (then weights adapt to them)
+    freeze_observers_after_images: int | None = Field(None, ge=0)
+
+    @model_validator(mode="after")
+    def _check(self) -> QatSettings:
+        if self.freeze_bn_after_images is not None:
+            raise ValueError(
+                "freeze_bn_after_images: qat folds BatchNorm into the convolutions before training (docs/qat.md), "
+                "so there are no BatchNorm statistics to freeze"
+            )
+        return self
+
+
+def _calibration(ctx: StageContext, cfg: QatSettings):
+    """The recipe's calibration batches, the first ``calibration_images`` of them when set."""
+    left = cfg.calibration_images
+    for batch in ctx.calibration_arrays(cfg.calibration_batch_size, "qat"):
+        if left is not None:
+            if left <= 0:
+                return
+            batch = batch[:left]
+            left -= len(batch)
+        yield batch
+
+
+def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tuple[FakeQuantPose, dict[str, Any]]:
+    """Prepare, calibrate and fine-tune; returns the fake-quantized model (observers frozen) and run details."""
+    torch.manual_seed(ctx.seed)
+    np.random.seed(ctx.seed)
+    t0 = time.time()
+    prepared, quantizer = prepare_qat_model(model, cfg.scheme, (ctx.pre.input_height, ctx.pre.input_width))
+    n_cal = calibrate(prepared, _calibration(ctx, cfg), cfg.observer_ema)
+    t_cal = time.time() - t0
+    callbacks = []
+    if cfg.freeze_observers_after_images is not None:
+        callbacks.append(FreezeObservers(cfg.freeze_observers_after_images))
+    state = None
+    if cfg.images > 0:
+        state = finetune_model(
+            cfg, prepared, ctx, model.config, callbacks=callbacks, train_mode=no_mode_switch, progress="qat"
+        )
+    freeze_observers(prepared)
+    details = {
+        "scheme": cfg.scheme.describe(),
+        "batchnorm": "folded before export",
+        "quantized_layers": len(quantizer.quantized),
+        "float_layers": quantizer.float_layers,
+        "calibration_images": n_cal,
+        "images": state.images_seen if state else 0,
+        "batch_size": cfg.batch_size,
+        "distill": cfg.distill is not None,
+        "observers_frozen_at": next((c.frozen_at for c in callbacks if c.frozen_at is not None), None),
+        "threads": torch.get_num_threads(),
+        "calibration_s": round(t_cal, 1),
+        "train_s": round(state.wall_s, 1) if state else 0.0,
+    }
+    return FakeQuantPose(prepared, model.config), details
+
+
+def run_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
+    name = ctx.claim_name(cfg.name or "qat")
+    fq, details = train_qat(cfg, model, ctx)
+    torch_metrics = ctx.evaluate_torch(fq, f"{name} (torch fake-quant)")
+    meta = dataclasses.replace(ctx.meta, model=model.config)
+    path = ctx.stage_dir / artifact_filename(name)
+    export_qdq(convert(fq.graph), meta, path)
+    check = describe_qdq(path)
+    details["artifact"] = {
+        k: check[k] for k in ("n_quantize", "n_dequantize", "all_pow2", "weight_scales_scalar", "float_layers")
+    }
+    if cfg.scheme.every_layer and check["float_layers"]:
+        raise RuntimeError(f"{path.name}: layers left in float in an every-layer scheme: {check['float_layers']}")
+    if cfg.scheme.pow2 and not check["all_pow2"]:
+        raise RuntimeError(f"{path.name}: scales that are not powers of two: {check['not_pow2'][:5]}")
+    scheme = {"engine": "torchao PT2E QAT (prepare_qat_pt2e / convert_pt2e), dynamo ONNX export"}
+    scheme.update(cfg.scheme.describe())
+    cand = Candidate(name, "int8", path, scheme=scheme, torch_metrics=torch_metrics)
+    return StageOutcome(model=model, candidates=[cand], details=details, changed=False)
+
+
+STAGES = {"qat": (QatSettings, run_qat)}

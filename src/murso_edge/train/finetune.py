@@ -1,0 +1,149 @@
+"""The ``finetune`` stage: recover accuracy after pruning (or any change) on on-the-fly synthetic images, through
+the training engine, with distillation from the unpruned float model by default.
+
+The data stream is the project's synthetic renderer with the input model's training scene and a seed of its own
+(not the reference run's training seed 0, nor the val/calib/test seeds 1-3), so fine-tuning images are new and
+evaluation images stay held out.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from murso_edge.data.augment import AugmentSpec
+from murso_edge.data.geometry import Camera
+from murso_edge.data.synthetic import SceneSpec, SyntheticDataset
+from murso_edge.errors import UserError
+from murso_edge.model.ursonet import MobileURSONet
+from murso_edge.pipeline.base import StageContext, StageOutcome, StageSettings
+from murso_edge.train.engine import DistillSettings, FitState, FreezeBatchNorm, fit, make_optimizer
+
+RESERVED_SEEDS = (0, 1, 2, 3)  # reference training stream, val, calib, test
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class FinetuneData(_Strict):
+    scene: SceneSpec | None = None  # None: the input model's training scene
+    train_seed: int = 20
+    augment: AugmentSpec = AugmentSpec(rotate_probability=0.0, blur_probability=0.2, jitter_probability=0.5)
+    workers: int = Field(0, ge=0)
+
+
+class FinetuneOptim(_Strict):
+    name: Literal["adamw", "sgd"] = "adamw"
+    lr: float = Field(1e-4, gt=0)
+    momentum: float = 0.9
+    weight_decay: float = Field(0.0, ge=0)
+    schedule: Literal["cosine", "constant"] = "cosine"
+    warmup_images: int = Field(0, ge=0)
+    min_lr_ratio: float = Field(0.01, ge=0, le=1)
+    grad_clip: float | None = 5.0
+
+
+class FitSettings(_Strict):
+    """How long and how to fine-tune: shared by ``finetune`` and (as its training part) ``qat``."""
+
+    images: int = Field(2000, ge=1, le=10_000_000)
+    batch_size: int = Field(32, ge=1, le=4096)
+    optim: FinetuneOptim = FinetuneOptim()
+    data: FinetuneData = FinetuneData()
+    distill: DistillSettings | None = DistillSettings()
+    freeze_bn_after_images: int | None = Field(None, ge=0)
+    beta: float = Field(1.0, ge=0)
+    threads: int | None = Field(None, ge=1)
+
+
+class FinetuneSettings(FitSettings, StageSettings):
+    kind: Literal["finetune"] = "finetune"
+
+
+def schedule_fn(settings: FitSettings):
+    """lr as a pure function of images seen: linear warm-up, then cosine to ``min_lr_ratio`` or constant."""
+    o, total = settings.optim, settings.images
+
+    def lr(seen: int) -> float:
+        if o.warmup_images and seen < o.warmup_images:
+            return o.lr * (seen + settings.batch_size) / o.warmup_images
+        if o.schedule == "constant":
+            return o.lr
+        prog = min(1.0, (seen - o.warmup_images) / max(1, total - o.warmup_images))
+        return o.lr * (o.min_lr_ratio + (1 - o.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * prog)))
+
+    return lr
+
+
+def synthetic_stream(settings: FitSettings, ctx: StageContext):
+    """The fine-tuning images: rendered on the fly at the model's input size, sample i a pure function of i."""
+    from murso_edge.data.sources import scene_of
+    from murso_edge.train.loop import TrainStream
+
+    if settings.data.train_seed in RESERVED_SEEDS:
+        raise UserError(
+            f"field 'data.train_seed': {settings.data.train_seed} is reserved (0 reference training, "
+            "1 val, 2 calib, 3 test); pick another seed"
+        )
+    pre = ctx.pre
+    cam = Camera.speed().resized(pre.input_width, pre.input_height)
+    base = SyntheticDataset(settings.data.train_seed, settings.images, cam, settings.data.scene or scene_of(ctx.meta))
+    return TrainStream(settings.data.train_seed, settings.images, settings.data.augment, pre, base, cam)
+
+
+def finetune_model(
+    settings: FitSettings,
+    model: torch.nn.Module,
+    ctx: StageContext,
+    head,
+    callbacks=(),
+    train_mode=None,
+    progress: str = "finetune",
+) -> FitState:
+    """Run the engine on ``model`` in place with the stage's data, schedule and distillation settings."""
+    from murso_edge.train.loop import worker_init
+
+    if settings.threads:
+        torch.set_num_threads(settings.threads)
+    torch.manual_seed(ctx.seed)
+    opt = make_optimizer(
+        model, settings.optim.name, settings.optim.lr, settings.optim.weight_decay, settings.optim.momentum
+    )
+    cbs = list(callbacks)
+    if settings.freeze_bn_after_images is not None:
+        cbs.append(FreezeBatchNorm(settings.freeze_bn_after_images))
+    return fit(
+        model,
+        synthetic_stream(settings, ctx),
+        opt,
+        schedule_fn(settings),
+        head=head,
+        total_images=settings.images,
+        batch_size=settings.batch_size,
+        callbacks=cbs,
+        teacher=ctx.baseline if settings.distill is not None else None,
+        teacher_config=ctx.baseline.config,
+        distill=settings.distill,
+        beta=settings.beta,
+        grad_clip=settings.optim.grad_clip,
+        seed=ctx.seed,
+        workers=settings.data.workers,
+        train_mode=train_mode,
+        progress=progress,
+        worker_init=worker_init,
+    )
+
+
+def run_finetune(cfg: FinetuneSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
+    student = copy.deepcopy(model)
+    state = finetune_model(cfg, student, ctx, student.config)
+    student.eval()
+    return StageOutcome(
+        model=student,
+        details={"images": state.images_seen, "wall_s": round(state.wall_s, 1), "distill": cfg.distill is not None},
+    )
