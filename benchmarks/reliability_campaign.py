@@ -41,9 +41,20 @@ class Row:
 
 def run_tests(log: Path) -> tuple[list[Row], str]:
     env = {**os.environ, "MURSO_CAMPAIGN_LOG": str(log)}
-    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_reliability.py"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "-o",
+        "addopts=",
+        "-q",
+        "-p",
+        "no:cacheprovider",
+        "tests/test_reliability.py",
+    ]
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
-    summary = (p.stdout.strip().splitlines() or ["(no output)"])[-1]
+    found = [ln for ln in p.stdout.splitlines() if " passed" in ln or " failed" in ln]
+    summary = found[-1].strip("= ") if found else "(no summary)"
     rows = []
     for line in log.read_text().splitlines() if log.exists() else []:
         r = json.loads(line)
@@ -82,6 +93,7 @@ def probe(case: str, owner: str, args: list[str], protect: list[Path], accept: C
     ok_code = accept(code) if accept else code == 2
     ok = ok_code and not crashed and (len(lines) == 1 or (accept is not None and code != 2)) and intact
     msg = lines[0].removeprefix("murso-edge: error: ") if lines else ("traceback" if crashed else out.strip()[-90:])
+    msg = msg.replace(os.getcwd() + "/", "").replace(os.getcwd(), ".")
     left = "inputs intact" if intact else "INPUT CHANGED"
     return Row("probe", case, code, msg[:140], left, "ok" if ok else f"pending: {owner}")
 
@@ -224,7 +236,7 @@ def probes(d: Path) -> list[Row]:
     )
     rows.append(
         probe(
-            "release --out names the checkpoint",
+            "release --out names the (untrained) checkpoint",
             "train/release.py",
             ["release", "--checkpoint", model, "--out", model, "--n", "2"],
             [model],
@@ -233,7 +245,9 @@ def probes(d: Path) -> list[Row]:
     rows.append(probe("inspect a binary file", "cli/main.py", ["inspect", binary], [binary]))
     rows.append(probe("fit-table --input-size 0x0", "budget/fit.py", ["fit-table", "--input-size", "0x0"], []))
     rows.append(
-        probe("score --labels a folder", "metrics/submission.py", ["score", "--submission", cal, "--labels", d], [])
+        probe(
+            "score --submission a YAML file", "metrics/submission.py", ["score", "--submission", cal, "--labels", d], []
+        )
     )
     rows.append(
         probe(
@@ -251,6 +265,7 @@ def gate_probes(d: Path, out: Path) -> list[Row]:
     import shutil
 
     rows = []
+    budget = ["--budget", ROOT / "recipes" / "budgets" / "default.yaml"]
     edited = d / "edited"
     shutil.copytree(out, edited)
     report = json.loads((edited / "report.json").read_text())
@@ -262,7 +277,7 @@ def gate_probes(d: Path, out: Path) -> list[Row]:
         probe(
             "gate on a report whose degradation was edited",
             "budget/gate.py",
-            ["gate", "--report", edited / "report.json", "--target", "zu3eg", "--out-dir", d / "g1"],
+            ["gate", "--report", edited / "report.json", "--target", "zu3eg", "--out-dir", d / "g1", *budget],
             [edited],
             accept=lambda c: c in (1, 2),
         )
@@ -274,7 +289,7 @@ def gate_probes(d: Path, out: Path) -> list[Row]:
             probe(
                 "gate on a report whose artifact changed",
                 "budget/gate.py",
-                ["gate", "--report", edited / "report.json", "--target", "zu3eg", "--out-dir", d / "g2"],
+                ["gate", "--report", edited / "report.json", "--target", "zu3eg", "--out-dir", d / "g2", *budget],
                 [edited],
             )
         )
@@ -293,6 +308,7 @@ def gate_probes(d: Path, out: Path) -> list[Row]:
                     d / "g3",
                     "--set",
                     f"defaults.latency_ms_max={value}",
+                    *budget,
                 ],
                 [out],
             )

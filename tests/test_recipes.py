@@ -7,9 +7,9 @@ import pytest
 from murso_edge.budget.gate import Budget
 from murso_edge.budget.targets import TargetProfile
 from murso_edge.compress.calibration import CalibrationSet
-from murso_edge.compress.recipe import QuantizeRecipe
 from murso_edge.config import load_config
 from murso_edge.errors import UserError
+from murso_edge.pipeline.recipe import load_recipe
 from murso_edge.train.recipe import TrainRecipe
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,9 +21,20 @@ def test_train_recipes_parse(path):
 
 
 def test_int8_recipe_parses_and_points_at_shipped_files():
-    r = load_config(QuantizeRecipe, ROOT / "recipes" / "int8.yaml")
+    r = load_recipe(ROOT / "recipes" / "int8.yaml")
     assert (ROOT / r.model.path).is_file() and (ROOT / r.calibration).is_file()
     assert r.eval.n >= 500 and r.model.bins == 8
+    assert [s.kind for s in r.stages] == ["fold_bn", "ptq"] and r.stages[1].keep_float == ["features.0.0"]
+
+
+COMPRESSION_RECIPES = sorted(p for p in (ROOT / "recipes").glob("*.yaml") if not p.name.startswith("train-"))
+
+
+@pytest.mark.parametrize("path", COMPRESSION_RECIPES, ids=lambda p: p.name)
+def test_compression_recipes_parse_as_v2(path):
+    r = load_recipe(path)
+    assert r.format_version == 2 and r.stages
+    assert r.eval.n is None or r.eval.n >= 500  # every shipped figure comes from >= 500 held-out images
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "recipes" / "targets").glob("*.yaml")), ids=lambda p: p.name)
@@ -43,11 +54,17 @@ def test_calibration_sets_parse(path):
 
 
 def test_override_errors_name_the_field(tmp_path):
-    with pytest.raises(UserError, match=r"int8.yaml: field 'quantize.calibration.percentile'"):
-        load_config(QuantizeRecipe, ROOT / "recipes" / "int8.yaml", ["quantize.calibration.percentile=50"])
+    with pytest.raises(UserError, match=r"int8.yaml: field 'stages.1.ptq.calibration.percentile'"):
+        load_recipe(ROOT / "recipes" / "int8.yaml", ["stages.1.calibration.percentile=50"])
+    with pytest.raises(UserError, match=r"field 'stages.7.x': '7' is not an index of a 2-item list"):
+        load_recipe(ROOT / "recipes" / "int8.yaml", ["stages.7.x=1"])
     with pytest.raises(UserError, match="expected FIELD.PATH=VALUE"):
-        load_config(QuantizeRecipe, ROOT / "recipes" / "int8.yaml", ["nonsense"])
+        load_recipe(ROOT / "recipes" / "int8.yaml", ["nonsense"])
     bad = tmp_path / "bad.yaml"
     bad.write_text("a: [1,\n")
     with pytest.raises(UserError, match="not valid YAML"):
-        load_config(QuantizeRecipe, bad)
+        load_recipe(bad)
+    v1 = tmp_path / "v1.yaml"
+    v1.write_text("quantize: {calibration: {percentile: 50}}\n")
+    with pytest.raises(UserError, match=r"v1.yaml: field 'quantize.calibration.percentile'"):
+        load_recipe(v1)

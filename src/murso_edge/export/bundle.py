@@ -138,6 +138,7 @@ def export_bundle(
                 "float": {k: report["float"][k] for k in CARD_KEYS},
                 "candidate": cand["name"],
                 "this_bundle": {k: metrics[k] for k in CARD_KEYS},
+                **({"int8": {k: metrics[k] for k in CARD_KEYS}} if precision == "int8" else {}),
                 "degradation": cand["degradation"],
                 "training": meta.training.get("data", ""),
             },
