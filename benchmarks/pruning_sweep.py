@@ -35,9 +35,9 @@ from murso_edge.model.checkpoint import CheckpointMeta, load_checkpoint
 from murso_edge.model.ursonet import MobileURSONet, count_parameters, decode_orientation, decode_position
 from murso_edge.prune.bins import keep_outputs, select_outputs
 from murso_edge.prune.features import prune_features
-from murso_edge.prune.head import pooled_features
+from murso_edge.prune.head import FeatureStats, pooled_features
 from murso_edge.prune.importance import feature_importance
-from murso_edge.prune.low_rank import FeatureStats, factor_head
+from murso_edge.prune.low_rank import factor_head
 
 
 @dataclass
@@ -79,10 +79,10 @@ def _keep_features(model: MobileURSONet, kind: str, keep: int, cal: Split) -> np
     return np.sort(np.argsort(-s, kind="stable")[:keep])
 
 
-def _feature_point(model: MobileURSONet, kind: str, keep: int, cal: Split, compensate: bool, tag: str) -> Point:
+def _feature_point(model: MobileURSONet, kind: str, keep: int, cal: Split, compensate: str) -> Point:
     idx = _keep_features(model, kind, keep, cal)
-    m = prune_features(model, idx, cal.feats.mean(0) if compensate else None)
-    return Point(f"features-{kind}{'' if compensate else '-nocomp'}{tag}", f"keep {keep}", m, idx)
+    m = prune_features(model, idx, FeatureStats.of(cal.feats), compensate)  # type: ignore[arg-type]
+    return Point(f"features-{kind}-{compensate}", f"keep {keep}", m, idx)
 
 
 def points(model: MobileURSONet, cal: Split, quick: bool) -> Iterator[Point]:
@@ -92,13 +92,13 @@ def points(model: MobileURSONet, cal: Split, quick: bool) -> Iterator[Point]:
     red = keep_outputs(model, select_outputs(model, redundant=True))
     yield Point("bins", "redundant", red, None)
     k_red = red.config.ori_outputs
-    for frac in (0.5, 0.25, 0.125):
+    for frac in (0.75, 0.5):
         top = max(1, round(frac * k_red))
         sel = select_outputs(model, redundant=True, keep_top=top, feats=cal.feats)
         yield Point("bins", f"redundant + top {top}", keep_outputs(model, sel), None)
-    for mass in (1e-5, 1e-4):
-        sel = select_outputs(model, redundant=True, min_mass=mass, feats=cal.feats)
-        yield Point("bins", f"redundant + mass >= {mass:g}", keep_outputs(model, sel), None)
+    for frac in (0.1, 0.25, 0.5):  # thresholds relative to the uniform mass 1 / K
+        sel = select_outputs(model, redundant=True, min_mass=frac / k_red, feats=cal.feats)
+        yield Point("bins", f"redundant + mass >= {frac:g}/K", keep_outputs(model, sel), None)
     stats = FeatureStats.of(cal.feats)
     ranks = [r for r in (512, 384, 256, 192, 128, 96, 64, 48, 32, 16) if r < min(f, k_red)]
     for r in ranks:
@@ -107,15 +107,16 @@ def points(model: MobileURSONet, cal: Split, quick: bool) -> Iterator[Point]:
     kinds = ("l2", "variance") if quick else ("l1", "l2", "activation", "variance", "taylor")
     for keep in (1024, 768, 640, 512, 384, 256):
         for kind in kinds:
-            yield _feature_point(model, kind, keep, cal, True, "")
-        yield _feature_point(model, "l2", keep, cal, False, "")
-    # composed: redundant bins -> features -> whitened low rank (the statistics of the kept features)
+            yield _feature_point(model, kind, keep, cal, "mean")
+        yield _feature_point(model, "l2", keep, cal, "none")
+        for kind in ("l2", "variance"):
+            yield _feature_point(model, kind, keep, cal, "regression")
+    # composed: redundant bins -> features (regression compensation) -> whitened low rank on the kept features
     for keep in (1280, 768, 512):
-        idx = _keep_features(red, "variance", keep, cal) if keep < f else np.arange(f)
-        fm = prune_features(red, idx, cal.feats.mean(0)) if keep < f else red
-        sub = FeatureStats.of(cal.feats[:, torch.from_numpy(idx)])
+        idx = _keep_features(red, "l2", keep, cal) if keep < f else np.arange(f)
+        fm = prune_features(red, idx, stats, "regression") if keep < f else red
         for r in (r for r in ranks if r <= 256):
-            yield Point("bins+features+low_rank", f"F {keep}, rank {r}", factor_head(fm, r, sub), idx)
+            yield Point("bins+features+low_rank", f"F {keep}, rank {r}", factor_head(fm, r, stats.subset(idx)), idx)
 
 
 def int8_bytes(model: MobileURSONet, meta: CheckpointMeta, cache: dict) -> int:
@@ -169,12 +170,15 @@ def run_model(path: Path, a: argparse.Namespace) -> list[dict]:
             }
         )
         pts.append(p)
-    base = rows[0]
-    for r in rows:
+        r, base = rows[-1], rows[0]
         r["esa_rel"] = r["esa"] / base["esa"] - 1.0
         r["head_compression"] = base["head_parameters"] / r["head_parameters"]
         r["saved_parameters"] = base_params - r["parameters"]
-        print(f"{label} {r['method']:<26} {r['setting']:<24} {r['parameters']:>9,} {100 * r['esa_rel']:+8.3f} %")
+        print(
+            f"{label} {r['method']:<26} {r['setting']:<26} {r['parameters']:>9,} {r['esa']:.5f} "
+            f"{100 * r['esa_rel']:+8.3f} %",
+            flush=True,
+        )
     if a.verify:
         verify(pts, rows, data, meta)
     return rows
@@ -284,14 +288,19 @@ def main() -> None:
     ap.add_argument("--point", action="append", default=[], type=_point, help="LABEL:BYTES:ESA of an artifact")
     ap.add_argument("--quick", action="store_true", help="feature importances l2 and variance only")
     ap.add_argument("--verify", action="store_true", help="re-score one model per method end to end")
+    ap.add_argument("--merge", type=Path, nargs="+", help="only re-tabulate and re-plot earlier pareto.json files")
     a = ap.parse_args()
     torch.set_num_threads(min(2, torch.get_num_threads()))
-    rows = [r for m in (a.model or [Path("models/reference-8bins.pt")]) for r in run_model(m, a)]
+    if a.merge:
+        rows = [r for p in a.merge for r in json.loads(p.read_text())]
+        meta_line = f"Merged from {', '.join(str(p) for p in a.merge)} (see each run's pareto.md for its settings)."
+    else:
+        rows = [r for m in (a.model or [Path("models/reference-8bins.pt")]) for r in run_model(m, a)]
+        meta_line = (
+            f"Models: {', '.join(str(m) for m in a.model or ['models/reference-8bins.pt'])}; synthetic test "
+            f"split, {a.n} images; calibration: {a.calib} images of the synthetic 'calib' split; no fine-tuning."
+        )
     mark_pareto(rows)
-    meta_line = (
-        f"Models: {', '.join(str(m) for m in a.model or ['models/reference-8bins.pt'])}; synthetic test "
-        f"split, {a.n} images; calibration: {a.calib} images of the synthetic 'calib' split; no fine-tuning."
-    )
     write_tables(rows, a.out, meta_line)
     (a.out / "pareto.json").write_text(json.dumps(rows, indent=1))
     plot(rows, a.point, a.plot)

@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 
 from murso_edge.compress.pipeline import run_quantize
+
 from murso_edge.compress.recipe import QuantizeRecipe
 from murso_edge.config import load_config
 

@@ -2,6 +2,7 @@
 
 import json
 
+import pytest
 import torch
 from typer.testing import CliRunner
 
@@ -68,7 +69,27 @@ def test_evaluate_on_speed_folder_matches_synthetic(tiny_checkpoint, tmp_path):
         str(tmp_path / "sub.csv"),
     )
     assert r.exit_code == 0, r.output
-    assert json.loads((tmp_path / "a.json").read_text())["n_images"] == 4
+    disk = json.loads((tmp_path / "a.json").read_text())
+    r = _run(
+        "evaluate",
+        "--model",
+        str(tiny_checkpoint),
+        "--data",
+        "synthetic",
+        "--split",
+        "test",
+        "--n",
+        "4",
+        "--json",
+        str(tmp_path / "b.json"),
+    )
+    assert r.exit_code == 0, r.output
+    mem = json.loads((tmp_path / "b.json").read_text())
+    assert disk["n_images"] == mem["n_images"] == 4
+    # same labels (the SPEED reader returns what synth wrote) and nearly the same images (JPEG round trip): the
+    # position error depends on labels and predictions only, so it must agree closely
+    assert disk["e_t_m"] == pytest.approx(mem["e_t_m"], rel=0.02)
+    assert disk["esa"] == pytest.approx(mem["esa"], rel=0.05)
     assert len((tmp_path / "sub.csv").read_text().splitlines()) == 4
 
 
@@ -104,5 +125,5 @@ def test_wrong_bins_weights_rejected(tmp_path):
         "state_dict": m.state_dict(),
     }
     torch.save(ck, tmp_path / "bad.pt")
-    with pytest.raises(UserError, match="do not fit bins=8"):
+    with pytest.raises(UserError, match=r"do not fit the declared model \(bins=8\).*ori.1.weight"):
         load_checkpoint(tmp_path / "bad.pt")

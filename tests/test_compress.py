@@ -19,12 +19,10 @@ def _trained_like(seed=0, bins=4):
     m = MobileURSONet(bins=bins)
     for mod in m.modules():
         if isinstance(mod, nn.BatchNorm2d):
-            c = mod.num_features
             mod.running_mean.uniform_(-0.5, 0.5)
             mod.running_var.uniform_(0.2, 3.0)
             mod.weight.data.uniform_(0.2, 2.0)
             mod.bias.data.uniform_(-0.3, 0.3)
-            assert c > 0
     return m.eval()
 
 
@@ -98,8 +96,8 @@ def test_bias_correction_cancels_mean_shift_of_a_linear_layer():
 
 def test_keep_float_patterns_resolve(tiny_checkpoint):
     from murso_edge.compress.ptq import resolve_keep_float
-    from murso_edge.export.artifacts import module_path
     from murso_edge.errors import UserError
+    from murso_edge.export.artifacts import module_path
     from murso_edge.export.onnx_graph import export_onnx
     from murso_edge.model.checkpoint import load_checkpoint
 

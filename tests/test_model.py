@@ -1,5 +1,6 @@
 """Mobile-URSONet shapes, parameter counts (the paper's table) and torchvision/authors' key compatibility."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -107,4 +108,9 @@ def test_public_api():
     from murso_edge.metrics import esa_score
 
     m = murso_edge.MobileURSONet(bins=None)
-    assert m.config.ori_outputs == 4 and callable(murso_edge.load_checkpoint) and callable(esa_score)
+    assert m.config.ori_outputs == 4 and sum(p.numel() for p in m.parameters()) == 2_232_839
+    # the documented entry points do what the README says: a perfect prediction scores 0
+    q = np.array([[1.0, 0.0, 0.0, 0.0]])
+    t = np.array([[0.0, 0.0, 8.0]])
+    s = esa_score(q, t, q, t)
+    assert s["esa"] == 0.0 and s["n_images"] == 1 and murso_edge.__version__

@@ -126,7 +126,7 @@ def test_report_v2_structure_and_figures(stages_run):
     # folding removes BatchNorm parameters: 2 per channel of every BN (MobileNet-v2 at width 1: 17,056 channels)
     assert rep["stages"][0]["params"] < rep["params"]["count"]
     assert set(rep["candidates"]) == {"fp32", "int8", "int8_pt"}
-    for name, c in rep["candidates"].items():
+    for c in rep["candidates"].values():
         assert _sha(out / c["file"]) == c["sha256"] == rep["files"][c["file"]]["sha256"]
         assert c["degradation"]["esa_rel"] == pytest.approx(
             (c["metrics"]["esa"] - rep["baseline"]["esa"]) / rep["baseline"]["esa"]

@@ -18,24 +18,26 @@ from murso_edge.model.ursonet import MobileURSONet, count_parameters
 from murso_edge.pipeline.base import StageContext
 from murso_edge.prune.bins import bin_mass, keep_outputs, select_outputs
 from murso_edge.prune.features import prune_features
-from murso_edge.prune.head import ori_matrix
+from murso_edge.prune.head import FeatureStats, ori_matrix
 from murso_edge.prune.importance import feature_importance
-from murso_edge.prune.low_rank import FeatureStats, choose_rank, factor_head, head_parameters
+from murso_edge.prune.low_rank import choose_rank, factor_head, head_parameters
 from murso_edge.prune.stage import STAGES, LowRankSettings, PruneBinsSettings, PruneFeaturesSettings
 
 W, H = 64, 40  # tiny input: MobileNet-v2's stride 32 leaves a 2x2 map
 
 
 def _model(bins: int = 4, seed: int = 0) -> MobileURSONet:
-    """An untrained model with a non-trivial head bias and BN statistics, so that no equality holds by accident."""
+    """An untrained model whose BatchNorm statistics were measured on random images (so its head inputs vary from
+    image to image instead of sitting at the ReLU6 bounds), with a sharp softmax and non-zero head biases."""
     torch.manual_seed(seed)
     m = MobileURSONet(bins=bins, position_encoding="uv_logz")
+    for mod in m.modules():
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.momentum = None  # cumulative average over the batches below
+    m.train()
     with torch.no_grad():
-        bn = m.features[18][1]
-        bn.running_mean.uniform_(-0.5, 0.5)
-        bn.running_var.uniform_(0.5, 2.0)
-        bn.bias.uniform_(0.5, 1.5)  # most features alive (between the ReLU6 bounds) on random images
-        m.ori[1].weight.mul_(30.0)  # sharper softmax than the init gives
+        m(torch.randn(16, 3, H, W, generator=torch.Generator().manual_seed(100 + seed)))
+        m.ori[1].weight.mul_(30.0)
         m.ori[1].bias.normal_()
         m.pos[0].bias.normal_()
     return m.eval()
@@ -102,7 +104,7 @@ def test_keep_top_and_min_mass_keep_the_most_probable_bins():
 def test_feature_pruning_cuts_backbone_conv_bn_and_both_heads():
     m = _model(bins=4)
     keep = np.arange(0, 1280, 3)  # 427 of 1,280
-    pruned = prune_features(m, keep)
+    pruned = prune_features(m, keep, compensate="none")
     conv, bn = pruned.features[18][0], pruned.features[18][1]
     assert conv.weight.shape == (427, 320, 1, 1) and conv.out_channels == 427
     assert bn.weight.shape == bn.running_var.shape == (427,)
@@ -128,12 +130,27 @@ def test_mean_compensation_equals_replacing_deleted_features_by_their_mean():
     f = m.forward_features(x).detach()
     mean = f.mean(0)
     keep = np.arange(1280)[::2]
-    pruned = prune_features(m, keep, mean)
+    pruned = prune_features(m, keep, FeatureStats.of(f), "mean")
     f_sub = mean.expand_as(f).clone()
     f_sub[:, keep] = f[:, keep]
     pos_ref, ori_ref = m.forward_head(f_sub)
     pos, ori = pruned(x)
     assert torch.allclose(pos, pos_ref, atol=1e-4) and torch.allclose(ori, ori_ref, rtol=1e-5, atol=2e-3)
+
+
+def test_regression_compensation_beats_mean_beats_none_on_its_calibration_images():
+    m = _model(bins=4)
+    x = _images(24, seed=7)
+    f = m.forward_features(x).detach()
+    stats = FeatureStats.of(f, shrinkage=1e-6)
+    keep = np.arange(1280)[::3]
+    with torch.no_grad():
+        pos_ref, ori_ref = m(x)
+        err = {}
+        for comp in ("none", "mean", "regression"):
+            pos, ori = prune_features(m, keep, stats, comp)(x)
+            err[comp] = float((ori - ori_ref).pow(2).mean() + (pos - pos_ref).pow(2).mean())
+    assert err["regression"] < 0.5 * err["mean"] and err["mean"] < 0.5 * err["none"]
 
 
 @pytest.mark.parametrize("kind", ["l1", "l2", "activation", "variance", "taylor"])
@@ -190,7 +207,7 @@ def test_whitened_low_rank_has_lower_logit_error_on_its_calibration_features():
 def _composed() -> tuple[MobileURSONet, CheckpointMeta]:
     m = _model(bins=4)
     m = keep_outputs(m, select_outputs(m, redundant=True))
-    m = prune_features(m, np.arange(0, 1280, 4), m.forward_features(_images(8)).detach().mean(0))
+    m = prune_features(m, np.arange(0, 1280, 4), FeatureStats.of(m.forward_features(_images(8)).detach()))
     m = factor_head(m, 12)
     meta = CheckpointMeta(preprocessing=Preprocessing(input_width=W, input_height=H))
     return m, meta
@@ -239,7 +256,8 @@ def ctx(tmp_path_factory) -> StageContext:
         {"kind": "prune_bins"},
         {"kind": "prune_bins", "keep_top": 10},
         {"kind": "prune_features", "keep": 300, "importance": "taylor"},
-        {"kind": "prune_features", "ratio": 0.5, "importance": "l2", "compensate_mean": False},
+        {"kind": "prune_features", "keep": 200, "compensate": "regression"},
+        {"kind": "prune_features", "ratio": 0.5, "importance": "l2", "compensate": "none"},
         {"kind": "low_rank", "param_budget": 20_000},
         {"kind": "low_rank", "energy": 0.9, "whiten": False},
     ],

@@ -202,12 +202,15 @@ def test_artifact_is_what_its_scheme_claims(qat_artifact):
         assert not d["all_pow2"] and d["activation_dtypes"] == ["uint8"]
 
 
-def test_export_is_deterministic(qat_artifact, tmp_path):
-    if qat_artifact["name"] != "per_tensor":
-        pytest.skip("one scheme is enough: the exporter does not depend on the scheme")
-    again = tmp_path / "again.onnx"
-    export_qdq(qat_artifact["converted"], _meta(), again)
-    assert again.read_bytes() == qat_artifact["path"].read_bytes()
+def test_export_is_deterministic(tmp_path):
+    torch.manual_seed(0)
+    prepared, _ = prepare_qat_model(_tiny_model(), QatScheme(weights="per_tensor"), (H, W))
+    calibrate(prepared, _batches(1))
+    converted = convert(prepared)
+    a, b = tmp_path / "a.onnx", tmp_path / "b.onnx"
+    export_qdq(converted, _meta(), a)
+    export_qdq(converted, _meta(), b)
+    assert a.read_bytes() == b.read_bytes()
 
 
 def _ptq_model(tmp_path, per_channel: bool, keep_float: list[str]):
@@ -261,8 +264,8 @@ def test_pow2_rounding_of_a_ptq_model_keeps_scales_consistent(tmp_path):
     inits = {i.name: onnx.numpy_helper.to_array(i) for i in g.initializer}
     prod = {o: n for n in g.node for o in n.output}
     for layer in [n for n in g.node if n.op_type in ("Conv", "Gemm")]:
-        s_in, s_w, s_b = (inits[prod[i].input[1]] for i in layer.input[:3])
-        assert float(s_b) == float(s_in) * float(s_w), layer.name
+        s_in, s_w, s_b = (inits[prod[i].input[1]].reshape(-1) for i in layer.input[:3])
+        assert s_in.size == s_w.size == s_b.size == 1 and s_b[0] == s_in[0] * s_w[0], layer.name
     out = ort.InferenceSession(rounded.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"image": x})
     for a, b in zip(ref, out):  # coarser grids, same network: outputs move by a fraction of their spread
         assert np.abs(a - b).max() < 0.5 * (np.abs(a).max() + 1e-6)

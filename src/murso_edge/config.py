@@ -35,8 +35,13 @@ def read_yaml(path: Path | str) -> dict[str, Any]:
     p = Path(path)
     if not p.is_file():
         raise UserError(f"{p}: file not found")
+    from murso_edge.io import note_input
+
+    note_input(p)
     try:
         data = yaml.safe_load(p.read_text())
+    except UnicodeDecodeError:
+        raise UserError(f"{p}: not a text (UTF-8) YAML file") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""

@@ -15,6 +15,7 @@ from tqdm import tqdm
 
 from murso_edge.data.base import PoseDataset
 from murso_edge.data.preprocess import to_input
+from murso_edge.errors import UserError
 from murso_edge.metrics.esa import distance_breakdown, esa_score
 from murso_edge.model.checkpoint import Preprocessing
 from murso_edge.model.ursonet import MobileURSONet
@@ -36,6 +37,8 @@ def predict_dataset(
     predict: BatchPredictor, data: PoseDataset, pre: Preprocessing, batch_size: int = 32, progress: str | None = None
 ) -> dict[str, np.ndarray]:
     """Predictions and labels for every sample: ``q_pred``, ``t_pred``, ``q_true``, ``t_true``, ``names``."""
+    if batch_size < 1:
+        raise UserError(f"batch size must be >= 1, got {batch_size}")
     out: dict[str, list] = {"q_pred": [], "t_pred": [], "q_true": [], "t_true": [], "names": []}
     idx = list(range(len(data)))
     bar = tqdm(total=len(idx), desc=progress, disable=None if progress else True, unit="img", leave=False)

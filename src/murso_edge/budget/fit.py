@@ -5,12 +5,17 @@ from __future__ import annotations
 from murso_edge.budget.graph import GraphReport, analyse, estimate_int8
 from murso_edge.budget.targets import TargetProfile, available_targets, load_target
 from murso_edge.compress.fold import fold_batchnorm
+from murso_edge.errors import UserError
 from murso_edge.export.onnx_graph import export_onnx
 from murso_edge.model import VARIANTS, MobileURSONet, count_parameters
 from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
 
+MIN_SIDE, MAX_SIDE = 32, 4096  # MobileNet-v2 downsamples 32x; larger inputs are far beyond any Zynq target
+
 
 def variant_fit(width: int, height: int, targets: list[str] | None = None) -> tuple[list[dict], list[TargetProfile]]:
+    if not (MIN_SIDE <= width <= MAX_SIDE and MIN_SIDE <= height <= MAX_SIDE):
+        raise UserError(f"--input-size {width}x{height}: each side must be in [{MIN_SIDE}, {MAX_SIDE}] pixels")
     profiles = [load_target(t) for t in (targets or available_targets())]
     rows = []
     for name, cfg in VARIANTS.items():

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 from xml.sax.saxutils import escape
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, field_validator
 
 from murso_edge.budget.graph import analyse
 from murso_edge.budget.targets import TargetProfile
@@ -33,6 +33,16 @@ class Limits(BaseModel):
     param_bytes_max: Limit = None
     peak_activation_bytes_max: Limit = None
     latency_ms_max: float | None = None
+
+    @field_validator("*")
+    @classmethod
+    def _finite_non_negative(cls, v: Limit) -> Limit:
+        # A NaN or negative limit can never be met: that is a broken budget (exit 2), not an exceeded one (exit 1).
+        if isinstance(v, bool):
+            raise ValueError("expected a number, a memory name or null, not a boolean")
+        if isinstance(v, (int, float)) and (not math.isfinite(v) or v < 0):
+            raise ValueError(f"a limit must be a finite number >= 0, got {v}")
+        return v
 
 
 class Budget(BaseModel):

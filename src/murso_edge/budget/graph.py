@@ -18,6 +18,7 @@ import numpy as np
 import onnx
 from onnx import numpy_helper
 
+from murso_edge.errors import UserError
 from murso_edge.export.artifacts import module_path
 
 PARAM_OPS = ("Conv", "Gemm", "MatMul", "BatchNormalization")
@@ -89,7 +90,7 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
     fused = sorted({n.op_type for n in proto.graph.node if n.domain.startswith("com.microsoft")})
     if fused:
         # An onnxruntime-optimised graph (a bundle's model.onnx): its fused contrib ops hide the layers.
-        raise ValueError(
+        raise UserError(
             f"onnxruntime-optimised graph ({', '.join(fused)}); analyse the QDQ model (a bundle's model.qdq.onnx)"
         )
     proto = _with_batch_one(proto)

@@ -107,9 +107,9 @@ def evaluate(
     model: Path = typer.Option(..., "--model", help="Checkpoint (.pt) or int8/float ONNX model."),
     data: str = typer.Option("synthetic", "--data", help="'synthetic' or a SPEED / SPEED+ root folder."),
     split: str = typer.Option("test", "--split", help="Split name (synthetic: train/val/calib/test)."),
-    n: int | None = typer.Option(None, "--n", help="Number of images (synthetic default 500; SPEED: all)."),
+    n: int | None = typer.Option(None, "--n", min=1, help="Number of images (synthetic default 500; SPEED: all)."),
     bins: int | None = typer.Option(None, "--bins", help="Fail unless the model has this many bins."),
-    batch_size: int = typer.Option(32, "--batch-size"),
+    batch_size: int = typer.Option(32, "--batch-size", min=1),
     json_out: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON here."),
     submission: Path | None = typer.Option(None, "--submission", help="Write a Kelvins submission CSV here."),
     speedplus_floors: bool = typer.Option(False, "--speedplus-floors", help="Zero errors below SPEED+ precision."),
@@ -118,8 +118,12 @@ def evaluate(
     from murso_edge.data.sources import open_dataset
     from murso_edge.data.speed import write_submission
     from murso_edge.evaluate import predict_dataset, score_predictions
+    from murso_edge.io import guard_output_file
     from murso_edge.runtime.predictors import open_predictor
 
+    for target in (json_out, submission):  # refuse a bad output path before the evaluation, not after it
+        if target is not None:
+            guard_output_file(target, [model, data])
     predict, meta = open_predictor(model, expect_bins=bins if bins is not None else "any")
     ds = open_dataset(data, split, meta, n)
     preds = predict_dataset(predict, ds, meta.preprocessing, batch_size, progress="evaluate")
@@ -189,7 +193,13 @@ def samples(
     """A picture grid of synthetic samples with the projected keypoints (for docs/)."""
     from murso_edge.data.preview import sample_grid
 
-    w, h = (int(v) for v in size.split("x"))
+    try:
+        w, h = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise UserError(f"--size {size!r}: expected WIDTHxHEIGHT, e.g. 480x300") from None
+    from murso_edge.data.synthetic import check_render_size
+
+    check_render_size(w, h)
     sample_grid(out, seed, rows, cols, w, h)
     console.print(f"wrote {out}")
 
@@ -270,7 +280,7 @@ app.command("compress", help="Alias of quantize: run a recipe's stages.")(quanti
 def calib_list(
     data: Path = typer.Option(..., "--data", help="SPEED / SPEED+ root folder."),
     split: str = typer.Option("train", "--split"),
-    n: int = typer.Option(256, "--n"),
+    n: int = typer.Option(256, "--n", min=1),
     seed: int = typer.Option(0, "--seed"),
     out: Path = typer.Option(..., "--out", help="Calibration set YAML to write (e.g. calibration/speed-256.yaml)."),
 ) -> None:
@@ -295,10 +305,22 @@ def inspect(
 
     if not model.is_file():
         raise UserError(f"{model}: model file not found")
+    import onnx
+    from google.protobuf.message import DecodeError
+
     try:
-        rep = analyse(model)
-    except Exception as exc:  # noqa: BLE001 - any file onnx cannot analyse is the user's input problem
-        raise UserError(f"{model}: cannot analyse ONNX model ({type(exc).__name__}: {exc})") from None
+        proto = onnx.load(str(model))
+    except (DecodeError, ValueError, RuntimeWarning) as exc:
+        raise UserError(f"{model}: not a readable ONNX model ({type(exc).__name__})") from None
+    if not any(n.domain.startswith("com.microsoft") for n in proto.graph.node):
+        try:
+            onnx.checker.check_model(proto)
+        except onnx.checker.ValidationError as exc:
+            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise UserError(f"{model}: not a valid ONNX model ({first})") from None
+    # analyse refuses an onnxruntime-fused graph with a pointer to the QDQ model (UserError); any other failure on
+    # a valid model is a bug and keeps its traceback
+    rep = analyse(proto)
     t = Table(title=f"{model.name} ({'QDQ int8' if rep.quantized else 'float'}), input {list(rep.input_shape)}")
     for col in ("#", "layer (module)", "op", "precision", "params", "bytes", "MACs", "output"):
         t.add_column(col, justify="right" if col not in ("layer (module)", "op") else "left")
@@ -425,6 +447,9 @@ def export(
     out: Path = typer.Option(Path("bundle"), "--out", help="Bundle folder to write."),
     target: str | None = typer.Option(None, "--target", help="Record this target profile in the manifest."),
     precision: str | None = typer.Option(None, "--precision", help="Deprecated: 'fp32' = --candidate fp32."),
+    sign_key: Path | None = typer.Option(
+        None, "--sign-key", help="Sign the bundle digest with this key (run.py --new-key KEY makes one)."
+    ),
     set_: list[str] = typer.Option([], "--set", help="Override one recipe field."),
 ) -> None:
     """Write the deploy bundle: a candidate with in-graph decoding, pre-processing spec, runtime, manifest."""
@@ -443,7 +468,7 @@ def export(
 
         report = report_folder(load_recipe(recipe, set_).output)
     assert report is not None
-    man = export_bundle(report, out, target, candidate)
+    man = export_bundle(report, out, target, candidate, sign_key)
     t = Table(title=f"bundle {out} (candidate {man['model_card']['candidate']})")
     t.add_column("file")
     t.add_column("bytes", justify="right")
@@ -484,15 +509,19 @@ def release(
     card_md: Path | None = typer.Option(None, "--card-md", help="Write the model card as Markdown here."),
 ) -> None:
     """Ship a trained checkpoint: weights-only model file, a measured model card (<out>.card.json), a curve."""
+    from murso_edge.io import atomic_write, check_not_input
     from murso_edge.train.release import release as do_release
 
+    for target in (out, curve, card_md):
+        if target is not None:
+            check_not_input(target, [checkpoint], folder=False)
     card = do_release(checkpoint, out, n, curve)
     if card_md is not None:
         from murso_edge.train.release import card_markdown
 
         rel = os.path.relpath(curve, card_md.parent) if curve else None
-        card_md.parent.mkdir(parents=True, exist_ok=True)
-        card_md.write_text(card_markdown(card, rel))
+        with atomic_write(card_md) as f:
+            f.write(card_markdown(card, rel))
     _print_eval(card["test"], f"{out.name} on {card['test']['split']}")
     console.print(f"wrote {out} and {out.with_suffix('.card.json')}")
 

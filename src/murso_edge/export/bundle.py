@@ -49,7 +49,11 @@ def report_folder(output: Path | str) -> Path:
 
 
 def export_bundle(
-    report_path: Path, out: Path, target: str | None = None, candidate: str | None = None
+    report_path: Path,
+    out: Path,
+    target: str | None = None,
+    candidate: str | None = None,
+    sign_key: Path | None = None,
 ) -> dict[str, Any]:
     """Bundle one candidate of a run (default: the report's final one; ``fp32`` for the float twin)."""
     if not report_path.is_file():
@@ -79,7 +83,7 @@ def export_bundle(
     decoded = append_decoding(proto, meta.model.orientation_bins(), meta.model.position_encoding)
     set_meta(decoded, meta)
 
-    with staged_dir(out) as stage:
+    with staged_dir(out, inputs=[report_path.parent, report_path], kind="bundle") as stage:
         portable = "model.qdq.onnx" if precision == "int8" else "model.float.onnx"
         save_onnx_atomic(decoded, stage / portable)
         optimize_offline(stage / portable, stage / "model.onnx")
@@ -147,5 +151,9 @@ def export_bundle(
             "requirements": ["numpy", "onnxruntime", "opencv-python-headless"],
             "versions": versions(),
         }
+        manifest = board.seal_manifest(manifest)  # records bundle_digest: the hash of the manifest's content
         _write_json(stage / "manifest.json", manifest)
+        if sign_key is not None:
+            board.sign_manifest(stage / "manifest.json", sign_key)
+            manifest = json.loads((stage / "manifest.json").read_text())
     return manifest

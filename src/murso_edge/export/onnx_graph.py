@@ -35,7 +35,10 @@ def export_onnx(
     x = torch.zeros(1, 3, meta.preprocessing.input_height, meta.preprocessing.input_width)
     buf = io.BytesIO()
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+        # Only the TorchScript exporter's deprecation notice (we pin this exporter on purpose: its graph is what the
+        # byte-identity test and the layer attribution rely on); every other warning reaches the user.
+        warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.onnx")
+        warnings.filterwarnings("ignore", message=r".*dynamo=False.*")
         torch.onnx.export(
             model,
             (x,),

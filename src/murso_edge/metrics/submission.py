@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from murso_edge.data.speed import read_label_entries, check_filename, label_pose
+from murso_edge.data.speed import check_filename, label_pose, read_label_entries
 from murso_edge.errors import BadDataError, UserError
 from murso_edge.io import note_input
 from murso_edge.metrics.esa import esa_score, summary

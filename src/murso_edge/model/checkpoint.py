@@ -217,7 +217,10 @@ def load_checkpoint(path: Path | str, expect_bins: int | None | str = "any") -> 
 
     ``expect_bins`` (an int, or None for regression) makes a variant mismatch a clear error.
     """
+    from murso_edge.io import note_input
+
     path = Path(path)
+    note_input(path)
     if not path.is_file():
         raise UserError(f"{path}: checkpoint file not found")
     try:

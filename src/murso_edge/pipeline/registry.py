@@ -27,9 +27,8 @@ STAGES: dict[str, tuple[type[StageSettings], StageFn]] = {
 
 
 def _register_optional() -> None:
-    from murso_edge.qat.stage import STAGES as QAT_STAGES
-
     from murso_edge.prune.stage import STAGES as PRUNE_STAGES
+    from murso_edge.qat.stage import STAGES as QAT_STAGES
 
     STAGES.update(PRUNE_STAGES)
     STAGES.update(QAT_STAGES)

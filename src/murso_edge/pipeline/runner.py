@@ -66,7 +66,7 @@ def run_recipe(recipe: Recipe, recipe_path: Path | str | None = None) -> dict[st
     model, meta = load_checkpoint(recipe.model.path, recipe.model.bins)
     eval_data = open_dataset(recipe.eval.data, recipe.eval.split, meta, recipe.eval.n)
     cal_data = cal_set.dataset(meta) if cal_set is not None else None
-    with staged_dir(recipe.output, inputs=input_paths(recipe, recipe_path)) as stage:
+    with staged_dir(recipe.output, inputs=input_paths(recipe, recipe_path), kind="quantize") as stage:
         report = _run_in(stage, recipe, model, meta, eval_data, cal_data)
         write_reports(stage, report)
     return report

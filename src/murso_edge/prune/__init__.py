@@ -6,8 +6,9 @@ recipe stages are in :mod:`murso_edge.prune.stage`.
 
 from murso_edge.prune.bins import bin_mass, keep_outputs, redundant_outputs, select_outputs
 from murso_edge.prune.features import prune_features
+from murso_edge.prune.head import FeatureStats
 from murso_edge.prune.importance import feature_importance
-from murso_edge.prune.low_rank import FeatureStats, choose_rank, factor_head, head_parameters, singular_values
+from murso_edge.prune.low_rank import choose_rank, factor_head, head_parameters, singular_values
 
 __all__ = [
     "FeatureStats",

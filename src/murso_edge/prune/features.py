@@ -10,13 +10,14 @@ it returns is checked to be exactly those four layers before anything is cut.
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Literal
 
 import numpy as np
 import torch
 import torch_pruning as tp
 
 from murso_edge.model.ursonet import MobileURSONet
-from murso_edge.prune.head import clone_model, ori_last, ori_matrix
+from murso_edge.prune.head import FeatureStats, clone_model, ori_last
 
 # Any input works for tracing: the network is convolutional up to a global pool; this one is cheap.
 _TRACE_INPUT = (1, 3, 64, 64)
@@ -49,32 +50,51 @@ def _has_weights(obj: object) -> bool:
     return isinstance(obj, torch.nn.Module) and any(True for _ in obj.parameters(recurse=False))
 
 
-def prune_features(model: MobileURSONet, keep: np.ndarray, feature_mean: torch.Tensor | None = None) -> MobileURSONet:
+Compensation = Literal["none", "mean", "regression"]
+
+
+def prune_features(
+    model: MobileURSONet, keep: np.ndarray, stats: FeatureStats | None = None, compensate: Compensation = "mean"
+) -> MobileURSONet:
     """A copy of ``model`` with only the head inputs ``keep`` (positions, any order; kept in ascending order).
 
-    ``feature_mean`` (F,), the calibration mean of the head inputs, folds each deleted feature's mean contribution
-    into both heads' biases, so only its variation around the mean is lost (exact for a constant feature).
+    With calibration ``stats`` the heads absorb what the deleted features carried: ``mean`` folds their mean
+    contribution into the biases (exact for a constant feature); ``regression`` also predicts them linearly from
+    the kept features (ridge least squares on the calibration covariance) and folds that prediction into the kept
+    columns, the closed-form optimum of the heads' squared output error on those images.
     """
     n = model.num_features
     keep = np.unique(np.asarray(keep, dtype=np.int64))
     if keep.size == 0 or keep[0] < 0 or keep[-1] >= n:
         raise ValueError(f"kept features must be non-empty positions in [0, {n})")
+    if compensate != "none" and stats is None:
+        raise ValueError(f"compensate={compensate!r} needs calibration statistics")
     remove = [int(i) for i in np.setdiff1d(np.arange(n), keep)]
     m = clone_model(model)
     if not remove:
         return m
-    if feature_mean is not None:
-        _fold_mean(m, remove, feature_mean)
+    if compensate != "none":
+        kept = [int(i) for i in keep]
+        if compensate == "regression":
+            a, c = stats.regression(kept, remove)
+        else:
+            a, c = torch.zeros(len(remove), len(kept), dtype=torch.float64), stats.mean[torch.as_tensor(remove)]
+        _fold(m, kept, remove, a, c)
     feature_group(m, remove).prune()
     m.set_config(replace(model.config, num_features=int(keep.size)))
     return m
 
 
 @torch.no_grad()
-def _fold_mean(model: MobileURSONet, remove: list[int], mean: torch.Tensor) -> None:
-    idx = torch.as_tensor(remove, dtype=torch.long)
-    mu = mean.double()[idx]
-    w_ori, _ = ori_matrix(model)
-    ori_last(model).bias.add_((w_ori[:, idx] @ mu).to(ori_last(model).bias.dtype))
-    pos = model.pos[0]
-    pos.bias.add_((pos.weight.double()[:, idx] @ mu).to(pos.bias.dtype))
+def _fold(model: MobileURSONet, keep: list[int], remove: list[int], a: torch.Tensor, c: torch.Tensor) -> None:
+    """Substitute f_remove = A f_keep + c into every Linear that reads the head inputs."""
+    k, r = torch.as_tensor(keep), torch.as_tensor(remove)
+    for lin in (model.pos[0], model.ori[1]):
+        w_rem = lin.weight.double()[:, r]
+        lin.weight[:, k] += (w_rem @ a).to(lin.weight.dtype)
+        delta = w_rem @ c
+        if lin.bias is not None:
+            lin.bias += delta.to(lin.bias.dtype)
+        else:  # the bias-free first factor of a low-rank head: the constant passes through the second one
+            last = ori_last(model)
+            last.bias += (last.weight.double() @ delta).to(last.bias.dtype)

@@ -11,39 +11,14 @@ between the two factors (sqrt(S) on each), which keeps their ranges alike for in
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 import torch
 from torch import nn
 
 from murso_edge.model.ursonet import MobileURSONet
-from murso_edge.prune.head import clone_model, ori_matrix
-
-RIDGE = 1e-6  # relative to the mean feature variance: keeps Sigma^-1/2 finite for dead (constant) features
-
-
-@dataclass(frozen=True)
-class FeatureStats:
-    """Mean (F,) and covariance (F, F) of the head inputs on calibration images, in float64."""
-
-    mean: torch.Tensor
-    cov: torch.Tensor
-
-    @classmethod
-    def of(cls, feats: torch.Tensor) -> FeatureStats:
-        f = feats.double()
-        mu = f.mean(0)
-        c = f - mu
-        return cls(mu, c.T @ c / max(1, f.shape[0]))
-
-    def sqrt_and_inverse(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Sigma^1/2 and Sigma^-1/2 of the ridge-regularised covariance."""
-        n = self.cov.shape[0]
-        lam = RIDGE * float(torch.diagonal(self.cov).mean().clamp_min(1e-12))
-        evals, evecs = torch.linalg.eigh(self.cov + lam * torch.eye(n, dtype=self.cov.dtype))
-        evals = evals.clamp_min(lam)
-        return (evecs * evals.sqrt()) @ evecs.T, (evecs / evals.sqrt()) @ evecs.T
+from murso_edge.prune.head import FeatureStats, clone_model, ori_matrix
 
 
 def _target(model: MobileURSONet, stats: FeatureStats | None) -> torch.Tensor:

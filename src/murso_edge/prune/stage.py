@@ -18,10 +18,10 @@ from pydantic import Field, model_validator
 from murso_edge.model.ursonet import MobileURSONet, count_parameters
 from murso_edge.pipeline.base import StageContext, StageOutcome, StageSettings
 from murso_edge.prune.bins import bin_mass, keep_outputs, redundant_outputs, select_outputs
-from murso_edge.prune.features import prune_features
-from murso_edge.prune.head import ori_logits, pooled_features
+from murso_edge.prune.features import Compensation, prune_features
+from murso_edge.prune.head import FeatureStats, ori_logits, pooled_features
 from murso_edge.prune.importance import DATA_FREE, FeatureImportance, feature_importance
-from murso_edge.prune.low_rank import FeatureStats, choose_rank, factor_head, head_parameters, singular_values
+from murso_edge.prune.low_rank import choose_rank, factor_head, head_parameters, singular_values
 
 
 def _exactly_one(obj: StageSettings, names: tuple[str, ...]) -> None:
@@ -51,14 +51,15 @@ class PruneBinsSettings(StageSettings):
 
 class PruneFeaturesSettings(StageSettings):
     """Keep ``keep`` head inputs (or the fraction ``ratio`` of them) by ``importance``, deleting the rest from the
-    backbone's last conv and BatchNorm and from both heads; ``compensate_mean`` folds the deleted features'
-    calibration means into the heads' biases."""
+    backbone's last conv and BatchNorm and from both heads; ``compensate`` folds what the deleted features carried
+    on the calibration images into the heads (``mean``: their means, into the biases; ``regression``: their
+    least-squares prediction from the kept features)."""
 
     kind: Literal["prune_features"] = "prune_features"
     keep: int | None = Field(None, ge=1)
     ratio: float | None = Field(None, gt=0, le=1)  # fraction of the head inputs KEPT
-    importance: FeatureImportance = "variance"
-    compensate_mean: bool = True
+    importance: FeatureImportance = "l2"
+    compensate: Compensation = "regression"
     pos_weight: float = Field(1.0, ge=0)
     batch_size: int = Field(32, ge=1)
 
@@ -69,7 +70,7 @@ class PruneFeaturesSettings(StageSettings):
 
     @property
     def needs_calibration(self) -> bool:
-        return self.compensate_mean or self.importance not in DATA_FREE
+        return self.compensate != "none" or self.importance not in DATA_FREE
 
 
 class LowRankSettings(StageSettings):
@@ -150,8 +151,8 @@ def run_prune_features(cfg: PruneFeaturesSettings, model: MobileURSONet, ctx: St
         q, t = _calibration_labels(ctx, "prune_features")
     score = feature_importance(model, cfg.importance, feats, q, t, cfg.pos_weight)
     keep = np.sort(np.argsort(-score, kind="stable")[:keep_n])
-    mean = feats.mean(0) if (cfg.compensate_mean and feats is not None) else None
-    pruned = prune_features(model, keep, mean)
+    stats = FeatureStats.of(feats) if cfg.compensate != "none" else None
+    pruned = prune_features(model, keep, stats, cfg.compensate)
     details = _sizes(model, pruned) | {"features_before": n, "features_kept": int(keep_n)}
     return StageOutcome(model=pruned, details=details)
 

@@ -7,9 +7,10 @@ arithmetic the converted torch model simulates. Three clean-ups make the file an
 - layer nodes (Conv, Gemm) are named the way the TorchScript exporter names them
   (``/features/features.1/conv/conv.0/conv.0.0/Conv``), so ``compress.ptq.module_path`` and every tool that
   attributes layers by node name read QAT artifacts as they read PTQ ones;
-- a ReLU6 ``Clip(0, 6)`` feeding a uint8 QuantizeLinear with zero point 0 and 255 * scale <= 6 is dropped: the
-  QuantizeLinear already clips to that range, so the result is bit-identical and the graph has the PTQ artifact's
-  Conv -> QuantizeLinear shape (onnxruntime would drop it at load time anyway);
+- a ReLU6 ``Clip(0, 6)`` feeding a QuantizeLinear whose codes for 0 and 6 are already the saturated ones (uint8,
+  zero point 0, 6 / scale >= 254.5) is dropped: QuantizeLinear clips the same way, so the result is bit-identical
+  and the graph has the PTQ artifact's Conv -> QuantizeLinear shape. With int8 symmetric activations (pow2 scheme)
+  the lower bound 0 is not a saturated code, and the Clip stays;
 - per-node exporter metadata (stack traces with local paths) and doc strings are removed, so the same model gives
   the same bytes on any machine.
 """
@@ -83,8 +84,11 @@ def drop_redundant_clips(proto: onnx.ModelProto) -> int:
             continue
         info = np.iinfo(zp.dtype)
         s, z = float(scale.reshape(-1)[0]), int(zp.reshape(-1)[0])
-        rep_lo, rep_hi = (info.min - z) * s, (info.max - z) * s
-        if rep_lo >= float(lo) and rep_hi <= float(hi):
+        # redundant when the clip bounds themselves already quantize to the saturated codes: then every value
+        # beyond a bound gets the same code with or without the Clip (QuantizeLinear rounds half to even)
+        code_lo = np.round(np.float32(lo) / np.float32(s)) + z
+        code_hi = np.round(np.float32(hi) / np.float32(s)) + z
+        if code_lo <= info.min and code_hi >= info.max:
             q.input[0] = clip.input[0]
             g.node.remove(clip)
             dropped += 1
@@ -114,9 +118,6 @@ def clean_qdq_proto(proto: onnx.ModelProto, meta: CheckpointMeta) -> onnx.ModelP
 
 def export_qdq(converted: torch.fx.GraphModule, meta: CheckpointMeta, path: Path | str) -> onnx.ModelProto:
     """Export a ``convert_pt2e`` model to ``path`` (input ``image``, dynamic batch; outputs ``pos``, ``ori``)."""
-    from torchao.quantization.pt2e import move_exported_model_to_eval
-
-    move_exported_model_to_eval(converted)  # no BatchNorm or Dropout to rewrite; marks the graph as inference
     pre = meta.preprocessing
     x = torch.zeros(2, 3, pre.input_height, pre.input_width)
     batch = torch.export.Dim("batch", min=1, max=MAX_BATCH)
@@ -124,6 +125,9 @@ def export_qdq(converted: torch.fx.GraphModule, meta: CheckpointMeta, path: Path
         # the exporter warns that torchvision is absent (its ops are not used here) and about deprecated helpers
         warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\.onnx")
         warnings.filterwarnings("ignore", category=DeprecationWarning)
+        # PT2E graphs refuse .eval(); this one has no mode-dependent op (no BatchNorm, no Dropout: prepare.py)
+        warnings.filterwarnings("ignore", message="Exporting a model while it is in training mode")
+        warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
         prog = torch.onnx.export(
             converted,
             (x,),

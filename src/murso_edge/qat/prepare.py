@@ -19,6 +19,7 @@ also widen the range the orientation Gemm's input observer learns.
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Iterable
 
 import numpy as np
@@ -135,4 +136,8 @@ def convert(prepared: torch.fx.GraphModule) -> torch.fx.GraphModule:
     """``convert_pt2e`` on a copy (the prepared model stays usable): fake quantizers -> quantize/dequantize ops
     with their learned scales, weights stored as int8 constants."""
     freeze_observers(prepared)
-    return convert_pt2e(copy.deepcopy(prepared), fold_quantize=True)
+    with warnings.catch_warnings():
+        # deep-copying an exported graph trips torch's own deprecated pytree check (LeafSpec), not ours
+        warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
+        copied = copy.deepcopy(prepared)
+    return convert_pt2e(copied, fold_quantize=True)
