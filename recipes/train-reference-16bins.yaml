@@ -40,7 +40,9 @@ optim:
   min_lr_ratio: 0.01
   grad_clip: 5.0
 batch_size: 32
-total_images: 120000
-val_every_images: 10000
+# Planned at 120,000 images; on the 2 shared CPU cores the first 30,016 took 80 minutes, so the run was shortened to
+# 48,000 at that point (resumed with this file: the cosine then continues from 0.31 x lr to its 1 % floor).
+total_images: 48000
+val_every_images: 6000
 checkpoint_every_images: 5000
 threads: 2
