@@ -85,9 +85,9 @@ def module_path(node: onnx.NodeProto | str) -> str:
         return _from_node_name(node)
     for prop in node.metadata_props:
         if prop.key == "pkg.torch.onnx.name_scopes":
-            # a list of scope names, outermost first, e.g. "['', 'features.1', 'features.1.conv.0']"
+            # scope names, outermost first, ending with the node's own name, e.g. "['', 'features.1', 'conv2d_1']"
             scopes = re.findall(r"'([^']*)'", prop.value)
-            named = [s for s in scopes if s]
+            named = [s for s in scopes[:-1] if s]
             if named:
                 return named[-1]
     return _from_node_name(node.name)

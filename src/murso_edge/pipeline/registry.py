@@ -13,6 +13,8 @@ from pydantic import Field
 
 from murso_edge.compress import stages as post_training
 from murso_edge.pipeline.base import StageSettings
+from murso_edge.prune.stage import STAGES as PRUNE_STAGES
+from murso_edge.qat.stage import STAGES as QAT_STAGES
 from murso_edge.train import finetune
 
 StageFn = Callable[..., Any]
@@ -23,21 +25,10 @@ STAGES: dict[str, tuple[type[StageSettings], StageFn]] = {
     "bias_correction": (post_training.BiasCorrectionSettings, post_training.run_bias_correction),
     "ptq": (post_training.PtqSettings, post_training.run_ptq),
     "finetune": (finetune.FinetuneSettings, finetune.run_finetune),
+    **PRUNE_STAGES,
+    **QAT_STAGES,
 }
 
-
-def _register_optional() -> None:
-    from murso_edge.prune.stage import STAGES as PRUNE_STAGES
-    from murso_edge.qat.stage import STAGES as QAT_STAGES
-
-    STAGES.update(PRUNE_STAGES)
-    STAGES.update(QAT_STAGES)
-
-
-try:  # noqa: SIM105 - the pruning and QAT packages register themselves once they exist
-    _register_optional()
-except ImportError:
-    pass
 
 StageConfig = Annotated[Union[tuple(cls for cls, _ in STAGES.values())], Field(discriminator="kind")]  # noqa: UP007
 

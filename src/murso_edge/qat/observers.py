@@ -17,12 +17,11 @@ Why custom observers rather than torchao's defaults:
 from __future__ import annotations
 
 import math
-from typing import Literal
 
 import torch
 from torchao.quantization.pt2e import MovingAverageMinMaxObserver, MovingAveragePerChannelMinMaxObserver
 
-Pow2Rounding = Literal["up", "nearest"]
+from murso_edge.qat.scheme import Pow2Rounding  # noqa: E402
 
 
 def pow2_scale(scale: torch.Tensor, rounding: Pow2Rounding = "up") -> torch.Tensor:

@@ -174,6 +174,4 @@ def _bias_scale(dq: onnx.NodeProto, consumers, producer, new_scale: dict[str, np
         if src is None or src.op_type != "DequantizeLinear":
             raise ValueError(f"layer {layer.name!r} has an int32 bias but input {inp!r} is not dequantized")
         scales.append(new_scale.get(src.input[1], arr(src.input[1])))
-    return (scales[0].reshape(-1)[:1].astype(np.float64) * scales[1].reshape(-1).astype(np.float64)).astype(
-        np.float32
-    )
+    return (scales[0].reshape(-1)[:1].astype(np.float64) * scales[1].reshape(-1).astype(np.float64)).astype(np.float32)

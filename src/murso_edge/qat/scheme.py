@@ -15,7 +15,9 @@ from typing import Literal
 import torch
 from pydantic import BaseModel, ConfigDict, model_validator
 
-from murso_edge.qat.observers import Pow2Rounding
+# kept here (not imported from observers) so that parsing a recipe does not import torchao
+Pow2Rounding = Literal["up", "nearest"]
+
 
 
 class QatScheme(BaseModel):

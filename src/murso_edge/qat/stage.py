@@ -22,17 +22,6 @@ from pydantic import Field, model_validator
 from murso_edge.export.artifacts import artifact_filename
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
-from murso_edge.qat.check import describe_qdq
-from murso_edge.qat.export import export_qdq
-from murso_edge.qat.prepare import (
-    FakeQuantPose,
-    FreezeObservers,
-    calibrate,
-    convert,
-    freeze_observers,
-    no_mode_switch,
-    prepare_qat_model,
-)
 from murso_edge.qat.scheme import QatScheme
 from murso_edge.train.finetune import FitSettings, finetune_model
 
@@ -71,7 +60,17 @@ def _calibration(ctx: StageContext, cfg: QatSettings):
         yield batch
 
 
-def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tuple[FakeQuantPose, dict[str, Any]]:
+def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tuple[Any, dict[str, Any]]:
+    # torchao is imported here, not at module level: parsing a recipe must not pay for (or print warnings of) it
+    from murso_edge.qat.prepare import (
+        FakeQuantPose,
+        FreezeObservers,
+        calibrate,
+        freeze_observers,
+        no_mode_switch,
+        prepare_qat_model,
+    )
+
     """Prepare, calibrate and fine-tune; returns the fake-quantized model (observers frozen) and run details."""
     torch.manual_seed(ctx.seed)
     np.random.seed(ctx.seed)
@@ -106,6 +105,10 @@ def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tupl
 
 
 def run_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
+    from murso_edge.qat.check import describe_qdq
+    from murso_edge.qat.export import export_qdq
+    from murso_edge.qat.prepare import convert
+
     name = ctx.claim_name(cfg.name or "qat")
     fq, details = train_qat(cfg, model, ctx)
     torch_metrics = ctx.evaluate_torch(fq, f"{name} (torch fake-quant)")
