@@ -265,3 +265,92 @@ def test_fp32_bundle_names_its_portable_model(bundle, tiny_int8, tmp_path):
     p = _run_board(tmp_path / "b32", bundle / "test" / "images" / "test", tmp_path / "s.csv")
     assert p.returncode == 0, p.stderr
     assert len((tmp_path / "s.csv").read_text().splitlines()) == 12
+
+
+def test_hand_pruned_head_round_trip_torch_onnx_bundle(tiny_checkpoint, tmp_path):
+    """Redundant bins deleted by hand: the model saves and reloads with its kept bins, the recipe's fp32 and int8
+    candidates score in onnxruntime as the torch model does, and the bundle runtime gives the report's poses."""
+    import dataclasses
+
+    from murso_edge.model.checkpoint import load_checkpoint, save_checkpoint
+
+    model, meta = load_checkpoint(tiny_checkpoint)
+    keep = np.flatnonzero(~model.bins.redundant)
+    # by hand, 4 bins (yaw, roll in {-180, -60, 60, 180}, pitch in {-90, -30, 30, 90}): yaw and roll 180 repeat -180;
+    # at pitch +-30 that leaves 3 x 3 each, at pitch +-90 (gimbal lock) only yaw -180 with 3 rolls: 18 + 6 = 24
+    assert keep.size == 24
+    with torch.no_grad():
+        lin = model.ori[1]
+        new = torch.nn.Linear(lin.in_features, keep.size)
+        new.weight.copy_(lin.weight[torch.from_numpy(keep)])
+        new.bias.copy_(lin.bias[torch.from_numpy(keep)])
+        model.ori[1] = new
+    model.set_config(dataclasses.replace(model.config, kept_bins=tuple(int(i) for i in keep)))
+    save_checkpoint(model, meta, tmp_path / "pruned.pt")
+    again, meta2 = load_checkpoint(tmp_path / "pruned.pt")
+    assert again.config.kept_bins == tuple(int(i) for i in keep) and again.ori[1].out_features == keep.size
+    x = torch.randn(2, 3, 40, 64)
+    for a, b in zip(model.eval()(x), again(x)):
+        assert torch.equal(a, b)
+
+    cal = tmp_path / "cal.yaml"
+    cal.write_text(yaml.safe_dump({"kind": "synthetic", "split": "calib", "n": 8}))
+    rec = tmp_path / "r.yaml"
+    rec.write_text(
+        yaml.safe_dump(
+            {
+                "format_version": 2,
+                "model": {"path": str(tmp_path / "pruned.pt")},
+                "eval": {"n": 12},
+                "calibration": str(cal),
+                "stages": [{"kind": "fold_bn"}, {"kind": "ptq"}],
+                "latency": {"runs": 30, "warmup": 0},
+                "output": str(tmp_path / "out"),
+            }
+        )
+    )
+    r = runner.invoke(app, ["quantize", "--recipe", str(rec)])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["candidates"]["fp32"]["metrics"]["esa"] == pytest.approx(rep["baseline"]["esa"], rel=1e-5)
+    r = runner.invoke(app, ["export", "--report", str(tmp_path / "out" / "report.json"), "--out", str(tmp_path / "b")])
+    assert r.exit_code == 0, r.output
+    dec = json.loads((tmp_path / "b" / "decoding.json").read_text())
+    assert dec["bin_grid_indices"] == keep.tolist() and len(dec["bin_quaternions"]) == keep.size
+    r = runner.invoke(
+        app,
+        [
+            "synth",
+            "--out",
+            str(tmp_path / "imgs"),
+            "--n",
+            "12",
+            "--seed",
+            "3",
+            "--size",
+            "64x40",
+            "--scene-from",
+            str(tiny_checkpoint),
+            "--ext",
+            "png",
+            "--split",
+            "test",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    p = _run_board(tmp_path / "b", tmp_path / "imgs" / "images" / "test", tmp_path / "sub.csv")
+    assert p.returncode == 0, p.stderr
+    r = runner.invoke(
+        app,
+        [
+            "score",
+            "--submission",
+            str(tmp_path / "sub.csv"),
+            "--labels",
+            str(tmp_path / "imgs" / "test.json"),
+            "--json",
+            str(tmp_path / "s.json"),
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "s.json").read_text())["esa"] == pytest.approx(rep["int8"]["esa"], rel=1e-4)

@@ -14,4 +14,4 @@ from murso_edge.runtime.board import preprocess
 
 def to_input(image: np.ndarray, pre: Preprocessing) -> np.ndarray:
     """uint8 grayscale (H, W) or RGB (H, W, 3) image -> float32 (3, h, w) normalised tensor data."""
-    return preprocess(image, pre.input_width, pre.input_height, pre.mean, pre.std)
+    return preprocess(image, pre.input_width, pre.input_height, pre.mean, pre.std, pre.resize)

@@ -101,7 +101,10 @@ def export_bundle(
                 "scale": 1.0 / 255.0,
                 "mean": list(pre.mean),
                 "std": list(pre.std),
-                "resize": "cv2.INTER_AREA when shrinking, cv2.INTER_LINEAR when enlarging",
+                "resize_method": pre.resize,
+                "resize": "cv2.INTER_AREA when shrinking, cv2.INTER_LINEAR when enlarging"
+                if pre.resize == "area"
+                else "Pillow's antialiased bilinear (pil_resize.py, bit-exact), then x / 255 (torchvision ToTensor)",
                 "camera_note": "the network was trained on the SPEED camera (fx = fy = 3003.41 px at 1920x1200); "
                 "feed full frames, resized as a whole",
             },
@@ -120,6 +123,10 @@ def export_bundle(
             dec["bin_grid_indices"] = ob.indices.tolist()  # each output's index into the bins^3 grid
         _write_json(stage / "decoding.json", dec)
         shutil.copyfile(board.__file__, stage / "run.py")
+        if pre.resize == "pil_bilinear":
+            from murso_edge.data import pil_resize
+
+            shutil.copyfile(pil_resize.__file__, stage / "pil_resize.py")
         files = {p.name: {"bytes": p.stat().st_size, "sha256": sha256_file(p)} for p in sorted(stage.iterdir())}
         manifest = {
             "format": BUNDLE_FORMAT,

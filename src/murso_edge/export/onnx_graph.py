@@ -38,7 +38,7 @@ def export_onnx(
         # Only the TorchScript exporter's deprecation notice (we pin this exporter on purpose: its graph is what the
         # byte-identity test and the layer attribution rely on); every other warning reaches the user.
         warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.onnx")
-        warnings.filterwarnings("ignore", message=r".*dynamo=False.*")
+        warnings.filterwarnings("ignore", message=r".*legacy TorchScript-based ONNX export.*")
         torch.onnx.export(
             model,
             (x,),

@@ -84,18 +84,44 @@ class _Terminated(KeyboardInterrupt):
 # ------------------------------------------------------------------------------------------------ pre-processing
 
 
-def preprocess(image: np.ndarray, width: int, height: int, mean, std) -> np.ndarray:
+RESIZE_METHODS = ("area", "pil_bilinear")
+
+
+def _pil_resize_fn():
+    """Pillow-exact antialiased bilinear resize (pure numpy): the bundle's own copy when run from a bundle, else the
+    toolkit's. Sibling first, so a board with murso-edge installed does not import torch."""
+    fn = _LOADED.get("pil_resize")
+    if fn is None:
+        try:
+            from pil_resize import pil_resize as fn  # type: ignore[import-not-found]
+        except ImportError:
+            from murso_edge.data.pil_resize import pil_resize as fn
+        _LOADED["pil_resize"] = fn
+    return fn
+
+
+_LOADED: dict[str, Any] = {}
+
+
+def preprocess(image: np.ndarray, width: int, height: int, mean, std, resize: str = "area") -> np.ndarray:
     """uint8 grayscale (H, W) or RGB (H, W, 3) image -> float32 (3, height, width), normalised.
 
-    Resizing shrinks with area averaging (cv2.INTER_AREA) and enlarges bilinearly; grayscale is replicated to three
-    channels; values are scaled to [0, 1] and normalised per channel.
+    ``resize="area"`` (murso-edge's models): shrink with area averaging (cv2.INTER_AREA), enlarge bilinearly.
+    ``resize="pil_bilinear"`` (the authors' checkpoints): Pillow's antialiased bilinear resize, bit-exact, then
+    ``x / 255`` exactly as torchvision's ``ToTensor``. Grayscale is replicated to three channels after resizing
+    (the same values, a third of the work); values are scaled to [0, 1] and normalised per channel.
     """
-    import cv2
+    if resize == "pil_bilinear":
+        if image.shape[:2] != (height, width):
+            image = _pil_resize_fn()(image, (width, height))
+        x = image.astype(np.float32) / np.float32(255.0)
+    else:
+        import cv2
 
-    if image.shape[:2] != (height, width):
-        interp = cv2.INTER_AREA if image.shape[1] > width else cv2.INTER_LINEAR
-        image = cv2.resize(image, (width, height), interpolation=interp)
-    x = image.astype(np.float32) * (1.0 / 255.0)
+        if image.shape[:2] != (height, width):
+            interp = cv2.INTER_AREA if image.shape[1] > width else cv2.INTER_LINEAR
+            image = cv2.resize(image, (width, height), interpolation=interp)
+        x = image.astype(np.float32) * (1.0 / 255.0)
     x = np.repeat(x[None], 3, axis=0) if x.ndim == 2 else np.ascontiguousarray(x.transpose(2, 0, 1))
     m = np.asarray(mean, np.float32)[:, None, None]
     s = np.asarray(std, np.float32)[:, None, None]
@@ -386,6 +412,8 @@ def read_preprocess(data: bytes, where: Path) -> dict[str, Any]:
             raise BundleError(f"{where}: '{k}' must be three finite numbers, got {pre.get(k)!r}")
     if any(s <= 0 for s in pre["std"]):
         raise BundleError(f"{where}: every 'std' value must be > 0")
+    if pre.get("resize_method", "area") not in RESIZE_METHODS:
+        raise BundleError(f"{where}: 'resize_method' must be one of {RESIZE_METHODS}, got {pre.get('resize_method')!r}")
     return pre
 
 
@@ -437,7 +465,9 @@ def _image_input(p: Path, pre: dict[str, Any]) -> np.ndarray:
         raise BundleError(str(exc)) from None
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    return preprocess(img, pre["input_width"], pre["input_height"], pre["mean"], pre["std"])[None]
+    return preprocess(
+        img, pre["input_width"], pre["input_height"], pre["mean"], pre["std"], pre.get("resize_method", "area")
+    )[None]
 
 
 def run(
