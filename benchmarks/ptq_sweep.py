@@ -1,72 +1,34 @@
-"""PTQ sweep: calibration method x cross-layer equalisation (x bias correction) -> measured ESA degradation.
+"""PTQ sweep: every calibration method, per-tensor weights and bias correction, measured on the same images.
 
-    python benchmarks/ptq_sweep.py --recipe recipes/int8.yaml [--bias-correction] [--out out/sweep]
+Runs ``recipes/ptq-sweep.yaml`` (one recipe v2 run: the ptq stages branch off the working model) and prints the
+candidates as a Markdown table. ``--recipe`` runs another sweep recipe; ``--set`` overrides its fields.
 
-Each cell is a full ``murso-edge quantize`` run (same images, same seed); the table is printed as Markdown and
-written to ``<out>/sweep.json``.
+    python benchmarks/ptq_sweep.py [--recipe recipes/ptq-sweep.yaml] [--set output=out/sweep2]
 """
 
 from __future__ import annotations
 
 import argparse
-import itertools
-import json
-from pathlib import Path
 
-from murso_edge.compress.pipeline import run_quantize
-
-from murso_edge.compress.recipe import QuantizeRecipe
-from murso_edge.config import load_config
+from murso_edge.pipeline.recipe import load_recipe
+from murso_edge.pipeline.runner import run_recipe
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--recipe", type=Path, default=Path("recipes/int8.yaml"))
-    ap.add_argument("--out", type=Path, default=Path("out/sweep"))
-    ap.add_argument("--methods", nargs="+", default=["minmax", "percentile", "entropy"])
-    ap.add_argument("--bias-correction", action="store_true", help="also sweep bias correction on/off")
-    ap.add_argument("--set", dest="sets", action="append", default=[], help="extra recipe override")
+    ap.add_argument("--recipe", default="recipes/ptq-sweep.yaml")
+    ap.add_argument("--set", action="append", default=[], dest="sets")
     a = ap.parse_args()
-    rows = []
-    bcs = (False, True) if a.bias_correction else (False,)
-    for method, cle, bc in itertools.product(a.methods, (False, True), bcs):
-        name = f"{method}-cle{int(cle)}-bc{int(bc)}"
-        sets = [
-            *a.sets,
-            f"quantize.calibration.method={method}",
-            f"quantize.equalize.enabled={str(cle).lower()}",
-            f"quantize.bias_correction={str(bc).lower()}",
-            f"output={a.out / name}",
-            f"name={name}",
-        ]
-        rep = run_quantize(load_config(QuantizeRecipe, a.recipe, sets))
-        rows.append(
-            {
-                "method": method,
-                "equalize": cle,
-                "bias_correction": bc,
-                "float_esa": rep["float"]["esa"],
-                "int8_esa": rep["int8"]["esa"],
-                "esa_rel": rep["degradation"]["esa_rel"],
-                "e_q_deg_abs": rep["degradation"]["e_q_deg_abs"],
-                "float_prepared_esa": rep.get("float_prepared", {}).get("esa"),
-                "sha256": rep["files"]["model_int8.onnx"]["sha256"],
-            }
-        )
+    rep = run_recipe(load_recipe(a.recipe, a.sets), a.recipe)
+    b = rep["baseline"]
+    print(f"baseline (float, torch): ESA {b['esa']:.5f} on {b['n_images']} images")
+    print("| candidate | ESA | degradation | e_q (deg) | e_t (rel) | sha256 |")
+    print("|---|---|---|---|---|---|")
+    for c in rep["candidates"].values():
+        m = c["metrics"]
         print(
-            f"{name}: ESA {rep['float']['esa']:.5f} -> {rep['int8']['esa']:.5f} "
-            f"({100 * rep['degradation']['esa_rel']:+.3f} %)",
-            flush=True,
-        )
-    a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "sweep.json").write_text(json.dumps(rows, indent=2))
-    print("\n| calibration | CLE | bias corr. | float ESA | float ESA after CLE/BC | int8 ESA | degradation |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        prep = f"{r['float_prepared_esa']:.5f}" if r["float_prepared_esa"] is not None else "-"
-        print(
-            f"| {r['method']} | {'on' if r['equalize'] else 'off'} | {'on' if r['bias_correction'] else 'off'} | "
-            f"{r['float_esa']:.5f} | {prep} | {r['int8_esa']:.5f} | {100 * r['esa_rel']:+.3f} % |"
+            f"| {c['name']} | {m['esa']:.5f} | {100 * c['degradation']['esa_rel']:+.3f} % | {m['e_q_deg']:.3f} "
+            f"| {m['e_t_rel']:.5f} | {c['sha256'][:12]} |"
         )
 
 
