@@ -239,38 +239,59 @@ def write_tables(rows: list[dict], out: Path, meta_line: str) -> None:
 
 
 def plot(rows: list[dict], extra: list[tuple[str, int, float]], path: Path) -> None:
+    """Every point faint, coloured by method family; each model's Pareto front as a line; baselines as stars."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 5.5))
-    groups: dict[tuple[str, str], list[dict]] = {}
-    for r in rows:
-        groups.setdefault((r["model"], r["method"]), []).append(r)
-    for (model, method), rs in groups.items():
-        rs = sorted(rs, key=lambda r: r["fp32_bytes"])
-        marker = "*" if method == "baseline" else "o"
-        ax.plot(
+    families = sorted({r["method"].split("-")[0] for r in rows if r["method"] != "baseline"})
+    colours = dict(zip(families, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    markers = {m: mk for m, mk in zip(sorted({r["model"] for r in rows}), "os^v")}
+    for (fam, model), rs in _groups(rows).items():
+        ax.scatter(
             [r["fp32_bytes"] / 1e6 for r in rs],
             [r["esa"] for r in rs],
-            marker=marker,
-            ms=4,
-            lw=0.8,
-            label=f"{model} {method}",
+            s=12,
+            alpha=0.45,
+            color=colours.get(fam, "k"),
+            marker=markers[model],
+            label=f"{model} {fam}",
+        )
+    for model in markers:
+        front = sorted((r for r in rows if r["model"] == model and r["pareto"]), key=lambda r: r["fp32_bytes"])
+        ax.plot([r["fp32_bytes"] / 1e6 for r in front], [r["esa"] for r in front], "k-", lw=1.0)
+        base = next(r for r in rows if r["model"] == model and r["method"] == "baseline")
+        ax.plot([base["fp32_bytes"] / 1e6], [base["esa"]], "r*", ms=11)
+        ax.annotate(
+            f"{model} float",
+            (base["fp32_bytes"] / 1e6, base["esa"]),
+            textcoords="offset points",
+            xytext=(-20, 8),
+            fontsize=8,
         )
     for label, nbytes, esa in extra:
         ax.plot([nbytes / 1e6], [esa], "kD", ms=6)
         ax.annotate(label, (nbytes / 1e6, esa), textcoords="offset points", xytext=(5, 5), fontsize=8)
     ax.set_xscale("log")
-    ax.set_xlabel("parameter bytes (MB; fp32 points: 4 x parameters, diamonds: measured artifacts)")
-    ax.set_ylabel("ESA (lower is better), no fine-tuning")
-    ax.set_ylim(top=min(ax.get_ylim()[1], 2.5 * min(r["esa"] for r in rows)))
+    ax.set_xlabel("parameter bytes, MB (points: fp32, 4 x parameters; diamonds: measured artifacts)")
+    ax.set_ylabel("ESA on 500 synthetic test images (lower is better), no fine-tuning")
+    ax.set_ylim(0.97 * min(r["esa"] for r in rows), 1.5 * min(r["esa"] for r in rows))
+    ax.set_title("Head pruning without fine-tuning: all points, and each model's Pareto front (line)", fontsize=10)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=6, ncol=2)
+    ax.legend(fontsize=7, ncol=2, loc="upper right")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
+
+
+def _groups(rows: list[dict]) -> dict[tuple[str, str], list[dict]]:
+    out: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        if r["method"] != "baseline":
+            out.setdefault((r["method"].split("-")[0], r["model"]), []).append(r)
+    return out
 
 
 def _point(s: str) -> tuple[str, int, float]:

@@ -62,7 +62,12 @@ def append_decoding(
             cur = node("Div", [sq, tr], [f"dec_m{k + 1}"])
         inits += [_const("dec_eye", np.eye(4, dtype=np.float32)[None]), _const("dec_axes12", np.array([1, 2]))]
         v = node("MatMul", [cur, "dec_probe"], ["dec_v2"])  # (B, 4, 2): two candidate vectors
-        norms = node("ReduceL2", [v], ["dec_vn"], axes=[1], keepdims=1)  # (B, 1, 2); axes an attribute in opset 17
+        opset = next(o.version for o in m.opset_import if o.domain in ("", "ai.onnx"))
+        if opset >= 18:  # ReduceL2's axes became an input in opset 18 (the dynamo-exported QAT graphs)
+            inits.append(_const("dec_axes1", np.array([1])))
+            norms = node("ReduceL2", [v, "dec_axes1"], ["dec_vn"], keepdims=1)  # (B, 1, 2)
+        else:
+            norms = node("ReduceL2", [v], ["dec_vn"], axes=[1], keepdims=1)  # (B, 1, 2); an attribute in opset 17
         n0 = node("Gather", [norms, "dec_idx0_s"], ["dec_n0"], axis=2)
         n1 = node("Gather", [norms, "dec_idx1_s"], ["dec_n1"], axis=2)
         v0 = node("Gather", [v, "dec_idx0_s"], ["dec_v0"], axis=2)

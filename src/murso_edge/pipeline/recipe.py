@@ -46,6 +46,9 @@ class Recipe(BaseModel):
     stages: list[StageConfig] = Field(min_length=1)
     latency: LatencySettings = LatencySettings()
     output: str = "out/int8"
+    # also write the final working model as a weights-only checkpoint (``model.pt``, format v2: a pruned or
+    # fine-tuned float model that later recipes can start from)
+    save_model: bool = False
 
 
 def v1_to_stages(quantize: dict[str, Any]) -> list[dict[str, Any]]:

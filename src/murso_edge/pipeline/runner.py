@@ -42,15 +42,13 @@ from murso_edge.pipeline.report import REPORT_FORMAT, REPORT_VERSION, degradatio
 from murso_edge.runtime.ort import OrtPosePredictor, make_session
 from murso_edge.runtime.timing import time_interleaved
 
-MAX_CALIBRATION_IMAGES = 100_000
+MODEL_FILE = "model.pt"
 
 
 def load_calibration(path: str) -> CalibrationSet:
     cs = load_config(CalibrationSet, path)
     if cs.size == 0:
         raise UserError(f"{path}: calibration set is empty (0 images)")
-    if cs.size > MAX_CALIBRATION_IMAGES:
-        raise UserError(f"{path}: field 'n': {cs.size:,} calibration images is more than {MAX_CALIBRATION_IMAGES:,}")
     return cs
 
 
@@ -121,6 +119,14 @@ def _run_in(stage: Path, recipe: Recipe, model: MobileURSONet, meta, eval_data, 
         stages.append(entry)
         candidates += [(c, i) for c in outcome.candidates]
 
+    saved = None
+    if recipe.save_model:
+        from murso_edge.model.checkpoint import save_checkpoint
+
+        saved = stage / MODEL_FILE
+        training = {**meta.training, "compressed_by": {"recipe": recipe.name, "stages": [s["kind"] for s in stages]}}
+        save_checkpoint(working, dataclasses.replace(meta, model=working.config, training=training), saved)
+
     fp32_path = stage / artifact_filename(FP32_CANDIDATE)
     fp32_meta = dataclasses.replace(meta, model=working.config)
     opset = next((c.opset for c in recipe.stages if c.kind == "ptq"), 17)
@@ -155,7 +161,10 @@ def _run_in(stage: Path, recipe: Recipe, model: MobileURSONet, meta, eval_data, 
             entry["torch_metrics"] = c.torch_metrics
             entry["parity_esa_rel"] = (m["esa"] - c.torch_metrics["esa"]) / c.torch_metrics["esa"]
         cand_report[c.name] = entry
-    return _assemble(recipe, meta, model, eval_data, cal_data, baseline, stages, cand_report, final, timings)
+    report = _assemble(recipe, meta, model, eval_data, cal_data, baseline, stages, cand_report, final, timings)
+    if saved is not None:
+        report["saved_model"] = {"file": saved.name, **file_record(saved), "params": count_parameters(working)}
+    return report
 
 
 def _assemble(recipe, meta, model, eval_data, cal_data, baseline, stages, cands, final, timings) -> dict[str, Any]:
