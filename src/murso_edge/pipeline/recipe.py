@@ -24,7 +24,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from murso_edge.compress.recipe import EvalData, LatencySettings, ModelRef, QuantizeSettings
 from murso_edge.config import _format_validation, apply_overrides, read_yaml
@@ -49,6 +49,13 @@ class Recipe(BaseModel):
     # also write the final working model as a weights-only checkpoint (``model.pt``, format v2: a pruned or
     # fine-tuned float model that later recipes can start from)
     save_model: bool = False
+
+    @model_validator(mode="after")
+    def _saved_model_must_load(self) -> Recipe:
+        if self.save_model and any(s.kind in ("fold_bn", "equalize") for s in self.stages):
+            raise ValueError("save_model writes a model that must load as a Mobile-URSONet: leave fold_bn and "
+                             "equalize to the recipe that quantizes it")
+        return self
 
 
 def v1_to_stages(quantize: dict[str, Any]) -> list[dict[str, Any]]:
