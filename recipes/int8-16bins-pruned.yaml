@@ -1,0 +1,20 @@
+# int8 PTQ of the pruned, fine-tuned 16-bin model (made by recipes/prune-16bins.yaml): the 16-bin model's accuracy
+# in less than the 8-bin int8 model's memory.
+#   murso-edge quantize --recipe recipes/int8-16bins-pruned.yaml
+#   murso-edge gate --report out/int8-16bins-pruned/report.json --target zu3eg
+format_version: 2
+name: int8-16bins-pruned
+seed: 0
+model: {path: models/reference-16bins-pruned.pt, bins: 16}
+eval: {data: synthetic, split: test, n: 500}
+calibration: calibration/synthetic-256.yaml
+stages:
+  - kind: fold_bn
+  - kind: ptq
+    name: int8
+    weights: {dtype: int8, per_channel: true, symmetric: true}
+    activations: {dtype: uint8, symmetric: false}
+    calibration: {method: minmax}
+    keep_float: ["features.0.0"]
+latency: {runs: 30, threads: 1}
+output: out/int8-16bins-pruned
