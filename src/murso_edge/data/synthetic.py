@@ -5,7 +5,7 @@ by this module. Image ``i`` of seed ``s`` is a pure function of ``(s, i)`` and o
 be re-rendered alone, in any process, in any order, which is what makes on-the-fly training resumable and the
 validation, calibration and test splits fixed without storing them.
 
-The scene follows ../shared/reference/tango-geometry.md: a bright foil body box, a dark glossy solar panel with a
+The scene follows docs/reference/tango-geometry.md: a bright foil body box, a dark glossy solar panel with a
 cell grid on top, three thin bright antenna rods (which break the symmetry), one directional Sun, little ambient
 light, black space or a textured Earth behind, slight blur and sensor noise. Polygons are drawn far-to-near
 (painter's algorithm) with back-face culling, supersampled then area-downsampled for anti-aliasing.

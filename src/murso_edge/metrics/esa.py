@@ -1,4 +1,4 @@
-"""ESA pose score (Kelvins SPEED challenge), as defined in ../shared/reference/esa-score.md.
+"""ESA pose score (Kelvins SPEED challenge), as defined in docs/reference/esa-score.md.
 
 Every compression stage is judged by how much it moves these numbers, so the float model, the int8 artifact and the
 board runtime all go through this one function.
