@@ -126,6 +126,15 @@ def select_candidate(rep: dict[str, Any], path: Path, name: str | None) -> dict[
     if not isinstance(file, str) or "/" in file or "\\" in file or file.startswith(".") or not isinstance(sha, str):
         raise UserError(f"{path}: malformed report: candidate {name!r} has no valid file name and sha256")
     derived = {"esa_rel": (esa - base_esa) / base_esa, "esa_abs": esa - base_esa}
+    checks = [(where, stated)]
+    if rep.get("format_version") == 2 and name == rep.get("final") and isinstance(rep.get("degradation"), dict):
+        checks.append(("degradation", rep["degradation"]))  # the top-level copy scripts read must agree too
+    for where, stated in checks:
+        _agrees(path, where, stated, derived)
+    return {"name": name, "file": file, "sha256": sha, "precision": precision, "degradation": derived}
+
+
+def _agrees(path: Path, where: str, stated: dict[str, Any], derived: dict[str, float]) -> None:
     for k, v in derived.items():
         got = _number(stated.get(k), path, f"{where}.{k}")
         if abs(got - v) > 1e-9 + 1e-6 * abs(v):
@@ -133,7 +142,6 @@ def select_candidate(rep: dict[str, Any], path: Path, name: str | None) -> dict[
                 f"{path}: field '{where}.{k}' ({got:.6g}) disagrees with the report's own ESA figures ({v:.6g}): "
                 "edited report?"
             )
-    return {"name": name, "file": file, "sha256": sha, "precision": precision, "degradation": derived}
 
 
 def _artifact(report_path: Path, cand: dict[str, Any]) -> Path:

@@ -107,9 +107,9 @@ def evaluate(
     model: Path = typer.Option(..., "--model", help="Checkpoint (.pt) or int8/float ONNX model."),
     data: str = typer.Option("synthetic", "--data", help="'synthetic' or a SPEED / SPEED+ root folder."),
     split: str = typer.Option("test", "--split", help="Split name (synthetic: train/val/calib/test)."),
-    n: int | None = typer.Option(None, "--n", min=1, help="Number of images (synthetic default 500; SPEED: all)."),
+    n: int | None = typer.Option(None, "--n", help="Number of images (synthetic default 500; SPEED: all)."),
     bins: int | None = typer.Option(None, "--bins", help="Fail unless the model has this many bins."),
-    batch_size: int = typer.Option(32, "--batch-size", min=1),
+    batch_size: int = typer.Option(32, "--batch-size"),
     json_out: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON here."),
     submission: Path | None = typer.Option(None, "--submission", help="Write a Kelvins submission CSV here."),
     speedplus_floors: bool = typer.Option(False, "--speedplus-floors", help="Zero errors below SPEED+ precision."),
@@ -121,6 +121,10 @@ def evaluate(
     from murso_edge.io import guard_output_file
     from murso_edge.runtime.predictors import open_predictor
 
+    if n is not None and n < 1:
+        raise UserError(f"--n {n}: expected a number of images >= 1")
+    if batch_size < 1:
+        raise UserError(f"--batch-size {batch_size}: expected >= 1")
     for target in (json_out, submission):  # refuse a bad output path before the evaluation, not after it
         if target is not None:
             guard_output_file(target, [model, data])
@@ -280,7 +284,7 @@ app.command("compress", help="Alias of quantize: run a recipe's stages.")(quanti
 def calib_list(
     data: Path = typer.Option(..., "--data", help="SPEED / SPEED+ root folder."),
     split: str = typer.Option("train", "--split"),
-    n: int = typer.Option(256, "--n", min=1),
+    n: int = typer.Option(256, "--n"),
     seed: int = typer.Option(0, "--seed"),
     out: Path = typer.Option(..., "--out", help="Calibration set YAML to write (e.g. calibration/speed-256.yaml)."),
 ) -> None:
