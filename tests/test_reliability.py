@@ -423,7 +423,13 @@ def test_signals_clean_up_and_exit(tmp_path, record, sig, code, msg):
             os.kill(os.getpid(), sig)
             time.sleep(5)
 
-    r = CliRunner().invoke(_app(cmd), ["cmd"])
+    # A process started in the background by a non-interactive shell (nohup, `cmd &`, some CI runners) inherits
+    # SIGINT as ignored; give the test process Python's own Ctrl-C handler, as an interactive run has.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        r = CliRunner().invoke(_app(cmd), ["cmd"])
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert r.exit_code == code and f"murso-edge: interrupted{' (SIGTERM)' if code == 143 else ''}" in r.output
     assert tag_of(out) == "v1" and not litter(tmp_path)
     record(f"{sig.name} while writing an output", code, f"murso-edge: {msg}", "previous output, no litter")
