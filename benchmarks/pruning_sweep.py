@@ -276,9 +276,13 @@ def plot(rows: list[dict], extra: list[tuple[str, int, float]], path: Path) -> N
         ax.annotate(label, (nbytes / 1e6, esa), textcoords="offset points", xytext=(5, 5), fontsize=8)
     ax.set_xscale("log")
     ax.set_xlabel("parameter bytes, MB (points: fp32, 4 x parameters; diamonds: measured artifacts)")
-    ax.set_ylabel("ESA on 500 synthetic test images (lower is better), no fine-tuning")
-    ax.set_ylim(0.97 * min(r["esa"] for r in rows), 1.5 * min(r["esa"] for r in rows))
-    ax.set_title("Head pruning without fine-tuning: all points, and each model's Pareto front (line)", fontsize=10)
+    ax.set_ylabel("ESA on 500 synthetic test images (lower is better)")
+    lowest = min([r["esa"] for r in rows] + [e for _, _, e in extra])
+    ax.set_ylim(0.97 * lowest, 1.5 * min(r["esa"] for r in rows))
+    title = "Head pruning without fine-tuning: all points, each model's Pareto front (line)"
+    if extra:
+        title += "; diamonds: recipe runs (fine-tuned, int8)"
+    ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, ncol=2, loc="upper right")
     fig.tight_layout()
