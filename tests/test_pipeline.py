@@ -214,3 +214,30 @@ def test_bad_stage_is_one_line_naming_file_and_field(stages_run, tmp_path, stage
     lines = [ln for ln in r.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and "bad.yaml" in lines[0] and needle in lines[0], r.output
     assert not (tmp_path / "o").exists()
+
+
+def test_gate_verify_remeasures_and_refuses_consistently_edited_figures(stages_run, tmp_path):
+    """Edit the candidate's ESA and both degradations consistently: only --verify, which re-measures the artifact
+    on the report's evaluation images, can tell; the honest report passes --verify."""
+    _, out, rep = stages_run
+    budget = tmp_path / "loose.yaml"
+    budget.write_text(yaml.safe_dump({"defaults": {"esa_rel_max": 100.0}}))
+    base = ["gate", "--target", "zu3eg", "--budget", str(budget)]
+    r = runner.invoke(app, [*base, "--report", str(out / "report.json"), "--verify", "--out-dir", str(tmp_path / "g")])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "g" / "gate.json").read_text())["verified"] is True
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for f in rep["files"]:
+        (bad / f).write_bytes((out / f).read_bytes())
+    edited = json.loads(json.dumps(rep))
+    c = edited["candidates"]["int8_pt"]
+    c["metrics"]["esa"] = rep["baseline"]["esa"] * 1.001
+    d = {"esa_rel": 0.001, "esa_abs": c["metrics"]["esa"] - rep["baseline"]["esa"]}
+    c["degradation"].update(d)
+    edited["degradation"].update(d)
+    (bad / "report.json").write_text(json.dumps(edited))
+    r = runner.invoke(app, [*base, "--report", str(bad / "report.json"), "--out-dir", str(tmp_path / "g2")])
+    assert r.exit_code == 0, r.output  # consistent edits pass the cheap checks...
+    r = runner.invoke(app, [*base, "--report", str(bad / "report.json"), "--verify", "--out-dir", str(tmp_path / "g3")])
+    assert r.exit_code == 2 and "re-measured" in r.output, r.output  # ...but not the re-measurement

@@ -166,12 +166,48 @@ def _resolve_limit(value: Limit, target: TargetProfile, name: str) -> float | No
     return float(value)
 
 
+def verify_measurement(report_path: Path, rep: dict[str, Any], cand: dict[str, Any], art: Path) -> dict[str, float]:
+    """Re-measure the candidate artifact (onnxruntime) and the float baseline (torch) on the report's evaluation
+    data, and refuse a report whose ESA figures differ: the only check that catches figures edited consistently.
+    Returns the re-measured degradation."""
+    from murso_edge.data.sources import open_dataset
+    from murso_edge.evaluate import evaluate_predictor, torch_predictor
+    from murso_edge.model.checkpoint import load_checkpoint
+    from murso_edge.runtime.ort import OrtPosePredictor
+
+    if rep.get("format_version") != 2:
+        raise UserError(f"{report_path}: --verify needs a format v2 report (re-run quantize)")
+    recipe = rep.get("recipe") if isinstance(rep.get("recipe"), dict) else {}
+    ev, model = recipe.get("eval", {}), recipe.get("model", {})
+    if not isinstance(ev, dict) or not isinstance(model, dict) or "path" not in model:
+        raise UserError(f"{report_path}: --verify: the report's recipe does not name its model and evaluation data")
+    pred = OrtPosePredictor(art)
+    data = open_dataset(ev.get("data", "synthetic"), ev.get("split", "test"), pred.meta, ev.get("n"))
+    pre, bs = pred.meta.preprocessing, int(ev.get("batch_size", 32))
+    got, _ = evaluate_predictor(pred, data, pre, bs, progress="verify candidate")
+    base_model, base_meta = load_checkpoint(model["path"])
+    base, _ = evaluate_predictor(
+        torch_predictor(base_model), data, base_meta.preprocessing, bs, progress="verify float"
+    )
+    stated_c = rep["candidates"][cand["name"]]["metrics"]["esa"]
+    stated_b = rep["baseline"]["esa"]
+    for what, measured, stated in (("candidate", got["esa"], stated_c), ("baseline", base["esa"], stated_b)):
+        if abs(measured - stated) > 1e-6 * max(1.0, abs(stated)):
+            raise UserError(
+                f"{report_path}: --verify: the {what}'s ESA re-measured on {ev.get('data')}:{ev.get('split')} is "
+                f"{measured:.6f}, the report says {stated:.6f}"
+            )
+    return {"esa_rel": (got["esa"] - base["esa"]) / base["esa"], "esa_abs": got["esa"] - base["esa"]}
+
+
 def evaluate_gate(
-    report_path: Path, target: TargetProfile, budget: Budget, candidate: str | None = None
+    report_path: Path, target: TargetProfile, budget: Budget, candidate: str | None = None, verify: bool = False
 ) -> dict[str, Any]:
     rep = _report(report_path)
     cand = select_candidate(rep, report_path, candidate)
     art = _artifact(report_path, cand)
+    if verify:
+        cand["degradation"] = verify_measurement(report_path, rep, cand, art)
     graph = analyse(art)  # memory and MACs from the artifact itself, not from the report
     precision = "int8" if graph.quantized else "fp32"
     measured = {
@@ -207,6 +243,7 @@ def evaluate_gate(
         "report": str(report_path),
         "candidate": cand["name"],
         "precision": precision,
+        "verified": verify,
         "artifact": str(art),
         "target": target.name,
         "target_description": target.description,

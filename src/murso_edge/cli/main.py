@@ -355,6 +355,9 @@ def gate(
     report: Path = typer.Option(..., "--report", help="report.json written by murso-edge quantize."),
     target: str = typer.Option(..., "--target", help="Target profile name (recipes/targets/) or YAML path."),
     candidate: str | None = typer.Option(None, "--candidate", help="Candidate to gate (default: the report's final)."),
+    verify: bool = typer.Option(
+        False, "--verify", help="Re-measure the candidate's and the baseline's ESA on the report's data first."
+    ),
     budget: Path = typer.Option(Path("recipes/budgets/default.yaml"), "--budget", help="Budget YAML."),
     set_: list[str] = typer.Option([], "--set", help="Override a budget field, e.g. defaults.latency_ms_max=50."),
     out_dir: Path | None = typer.Option(
@@ -368,7 +371,7 @@ def gate(
     try:
         prof = load_target(target)
         bud = load_budget(budget, set_)
-        g = evaluate_gate(report, prof, bud, candidate)
+        g = evaluate_gate(report, prof, bud, candidate, verify)
         default_out = (
             report.parent / f"gate-{prof.name}"
             if candidate is None
