@@ -111,3 +111,62 @@ def test_warm_start_nearest_bins_keeps_the_decoded_orientation():
     q8, q16 = decode_soft(logits8, a), decode_soft(logits8[:, torch.from_numpy(rows)], b)
     ang = 2 * np.degrees(np.arccos(np.clip((q8 * q16).sum(1).abs().numpy(), 0, 1)))
     assert ang.max() < 10.0  # the 8-bin grid spacing is 51.4 deg
+
+
+def test_torchrun_two_processes_gloo_end_with_identical_weights(tmp_path):
+    """`torchrun --nproc_per_node 2` (gloo on CPU): each rank renders its own shard of every global batch, DDP
+    averages the gradients, and both ranks' weights (checksums gathered from each rank) end identical."""
+    import socket
+    import subprocess
+    import sys
+
+    import yaml
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rec = tmp_path / "r.yaml"
+    rec.write_text(
+        yaml.safe_dump(
+            {
+                "out_dir": str(tmp_path / "run"),
+                "seed": 1,
+                "threads": 1,
+                "model": {"bins": 4, "position_encoding": "uv_logz"},
+                "data": {"input_size": [64, 40], "val_images": 4, "workers": 0},
+                "optim": {"name": "adamw", "lr": 1e-3, "schedule": "cosine", "warmup_images": 8},
+                "batch_size": 4,
+                "total_images": 32,
+                "val_every_images": 16,
+                "checkpoint_every_images": 16,
+                "channels_last": False,
+            }
+        )
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_addr",
+        "127.0.0.1",
+        "--master_port",
+        str(port),
+        "-m",
+        "murso_edge.cli.main",
+        "train",
+        "--recipe",
+        str(rec),
+    ]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, meta = load_checkpoint(tmp_path / "run" / "model.pt")
+    d = meta.training["distributed"]
+    assert d["world_size"] == 2 and d["backend"] == "gloo"
+    assert len(d["rank_weight_sha256"]) == 2 and d["rank_weight_sha256"][0] == d["rank_weight_sha256"][1]
+    assert meta.training["images_seen"] == 32  # 4 steps of 2 ranks x 4 images
+    from murso_edge.train.engine import rank_shard
+
+    shards = [rank_shard(0, 4, 4, r, 2) for r in (0, 1)]
+    assert sorted(shards[0] + shards[1]) == list(range(32)) and not set(shards[0]) & set(shards[1])

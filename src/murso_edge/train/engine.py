@@ -79,6 +79,25 @@ def make_optimizer(
     return torch.optim.AdamW(groups, lr=lr)
 
 
+def world() -> tuple[int, int]:
+    """(rank, world size) of a torchrun / DistributedDataParallel run, (0, 1) otherwise."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def rank_shard(start: int, n_steps: int, batch_size: int, rank: int, size: int) -> list[int]:
+    """Sample indices of this rank: step k's global batch is images [start + k*B*W, start + (k+1)*B*W), and rank r
+    renders its r-th slice of B. The union over ranks is the single-process stream of a W-times larger batch."""
+    out: list[int] = []
+    for k in range(n_steps):
+        base = start + k * batch_size * size + rank * batch_size
+        out.extend(range(base, base + batch_size))
+    return out
+
+
 def crossed(before: int, after: int, every: int) -> bool:
     """True when a multiple of ``every`` lies in (before, after]: periodic work keyed on images, not steps."""
     return every > 0 and after // every > before // every
@@ -122,11 +141,20 @@ def fit(
     train_mode = train_mode or (lambda m: m.train())
     stop_at = min(total_images, stop_at or total_images)
     start = state.images_seen
-    n_steps = max(0, (stop_at - start) // batch_size)
+    rank, size = world()
+    step_images = batch_size * size  # images per optimiser step over all ranks
+    n_steps = max(0, (stop_at - start) // step_images)
+    net = model
+    if size > 1:  # DistributedDataParallel: gradients averaged over ranks, so every rank keeps the same weights
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model)
+        if rank != 0:
+            hooks = FitHooks()  # only rank 0 validates, logs and writes checkpoints
     loader = DataLoader(
         data,
         batch_size=batch_size,
-        sampler=range(start, start + n_steps * batch_size),
+        sampler=rank_shard(start, n_steps, batch_size, rank, size),
         num_workers=workers,
         worker_init_fn=worker_init if workers else None,
         prefetch_factor=4 if workers else None,
@@ -141,7 +169,14 @@ def fit(
         teacher.eval()
     run_loss = {"ori": 0.0, "pos": 0.0, "distill": 0.0, "n": 0}
     t0, wall0 = time.time(), state.wall_s
-    bar = tqdm(total=stop_at, initial=start, unit="img", desc=progress, mininterval=30 if not _tty() else 0.5)
+    bar = tqdm(
+        total=stop_at,
+        initial=start,
+        unit="img",
+        desc=progress,
+        mininterval=30 if not _tty() else 0.5,
+        disable=True if rank != 0 else None,
+    )
     train_mode(model)
     for x, q, t in loader:
         x, q, t = x.to(device, memory_format=memory_format), q.to(device), t.to(device)
@@ -150,7 +185,7 @@ def fit(
             g["lr"] = lr
         for cb in callbacks:
             cb.on_step(model, state.images_seen)
-        pos_out, ori_out = model(x)
+        pos_out, ori_out = net(x)
         l_pos = position_loss(pos_out, t, head.position_encoding)
         l_ori = orientation_loss_bins(ori_out, q, t, bins, h_bins)
         loss = beta * l_ori + l_pos
@@ -177,13 +212,13 @@ def fit(
             torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
         optimizer.step()
         before = state.images_seen
-        state.images_seen += batch_size
+        state.images_seen += step_images
         state.wall_s = wall0 + time.time() - t0
         run_loss["ori"] += l_ori.item() * batch_size
         run_loss["pos"] += l_pos.item() * batch_size
         run_loss["distill"] += float(l_dist.item()) * batch_size
         run_loss["n"] += batch_size
-        bar.update(batch_size)
+        bar.update(step_images)
         seen = state.images_seen
         if hooks.validate is not None and (crossed(before, seen, hooks.validate_every) or seen >= total_images):
             n = max(1, run_loss["n"])

@@ -154,6 +154,7 @@ def train(
     ``max_images`` stops early (after that many images in total) with a resumable ``last.pt``, for tests and
     for chopping a long run into pieces.
     """
+    rank, size = _init_distributed(recipe)
     out = Path(recipe.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     threads = recipe.threads or os.cpu_count() or 1
@@ -223,11 +224,47 @@ def train(
         memory_format=mem,
         worker_init=worker_init,
     )
+    if size > 1:
+        meta.training = {**_training_meta(recipe, state), "distributed": _ranks_agree(model, size)}
+        if rank != 0:
+            return last
     if state.images_seen >= recipe.total_images:
-        meta.training = _training_meta(recipe, state)
+        meta.training = {
+            **_training_meta(recipe, state),
+            **({"distributed": meta.training["distributed"]} if size > 1 else {}),
+        }
         save_checkpoint(model.to(memory_format=torch.contiguous_format).cpu(), meta, out / "model.pt")
         return out / "model.pt"
     return last
+
+
+def _init_distributed(recipe: TrainRecipe) -> tuple[int, int]:
+    """Join the process group torchrun describes (WORLD_SIZE > 1): gloo on CPU, nccl on CUDA."""
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return 0, 1
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        cuda = recipe.device in ("auto", "cuda") and torch.cuda.is_available()
+        if cuda:  # one GPU per rank: "cuda" below then means this rank's device
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+        dist.init_process_group("nccl" if cuda else "gloo")
+    return dist.get_rank(), dist.get_world_size()
+
+
+def _ranks_agree(model: torch.nn.Module, size: int) -> dict[str, Any]:
+    """Every rank's checksum of its trainable weights, gathered: DDP keeps them identical (BatchNorm running
+    statistics are rank 0's, broadcast before each forward), and the checkpoint records that it did."""
+    import hashlib
+
+    import torch.distributed as dist
+
+    h = hashlib.sha256()
+    for v in model.parameters():
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    sums: list[Any] = [None] * size
+    dist.all_gather_object(sums, h.hexdigest())
+    return {"world_size": size, "backend": dist.get_backend(), "rank_weight_sha256": sums}
 
 
 def _tty() -> bool:
