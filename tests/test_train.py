@@ -126,23 +126,8 @@ def test_torchrun_two_processes_gloo_end_with_identical_weights(tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     rec = tmp_path / "r.yaml"
-    rec.write_text(
-        yaml.safe_dump(
-            {
-                "out_dir": str(tmp_path / "run"),
-                "seed": 1,
-                "threads": 1,
-                "model": {"bins": 4, "position_encoding": "uv_logz"},
-                "data": {"input_size": [64, 40], "val_images": 4, "workers": 0},
-                "optim": {"name": "adamw", "lr": 1e-3, "schedule": "cosine", "warmup_images": 8},
-                "batch_size": 4,
-                "total_images": 32,
-                "val_every_images": 16,
-                "checkpoint_every_images": 16,
-                "channels_last": False,
-            }
-        )
-    )
+    r = _recipe(tmp_path / "run", total_images=32, val_every_images=16, checkpoint_every_images=16, channels_last=False)
+    rec.write_text(yaml.safe_dump(r.model_dump(mode="json")))
     cmd = [
         sys.executable,
         "-m",
