@@ -296,7 +296,7 @@ def test_qat_stage_writes_a_candidate_with_torch_parity(tiny_checkpoint, tmp_pat
 
     ctx = StageContext(
         meta=meta, seed=0, stage_dir=tmp_path, baseline=model, eval_data=ev, eval_batch_size=8,
-        calibration_data=cal, calibration_source="test", evaluate_torch=ev_torch, evaluate_onnx=ev_onnx,
+        calibration_data=cal, evaluate_torch=ev_torch, evaluate_onnx=ev_onnx,
     )  # fmt: skip
     cfg = QatSettings.model_validate(
         {

@@ -460,7 +460,7 @@ def export(
     set_: list[str] = typer.Option([], "--set", help="Override one recipe field."),
 ) -> None:
     """Write the deploy bundle: a candidate with in-graph decoding, pre-processing spec, runtime, manifest."""
-    from murso_edge.export.bundle import export_bundle, report_folder
+    from murso_edge.export.bundle import export_bundle, report_of
 
     if (recipe is None) == (report is None):
         raise UserError("export: give exactly one of --recipe or --report")
@@ -473,7 +473,7 @@ def export(
     if recipe is not None:
         from murso_edge.pipeline.recipe import load_recipe
 
-        report = report_folder(load_recipe(recipe, set_).output)
+        report = report_of(load_recipe(recipe, set_).output)
     assert report is not None
     man = export_bundle(report, out, target, candidate, sign_key)
     t = Table(title=f"bundle {out} (candidate {man['model_card']['candidate']})")

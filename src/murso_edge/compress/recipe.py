@@ -68,14 +68,3 @@ class LatencySettings(_Strict):
     runs: int = Field(30, ge=30)
     warmup: int = Field(5, ge=0)
     threads: int = Field(1, ge=1)
-
-
-class QuantizeRecipe(_Strict):
-    name: str = "int8"
-    seed: int = 0
-    model: ModelRef = ModelRef()
-    eval: EvalData = EvalData()
-    calibration: str = "calibration/synthetic-256.yaml"
-    quantize: QuantizeSettings = QuantizeSettings()
-    latency: LatencySettings = LatencySettings()
-    output: str = "out/int8"

@@ -44,7 +44,7 @@ def _write_json(path: Path, obj: Any) -> None:
     path.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
-def report_folder(output: Path | str) -> Path:
+def report_of(output: Path | str) -> Path:
     return Path(output) / REPORT_JSON
 
 

@@ -62,7 +62,6 @@ class StageContext:
     eval_data: PoseDataset
     eval_batch_size: int
     calibration_data: PoseDataset | None
-    calibration_source: str | None
     evaluate_torch: Callable[[torch.nn.Module, str], dict[str, Any]]
     evaluate_onnx: Callable[[Path, str], dict[str, Any]]
     used_names: set[str] = field(default_factory=set)

@@ -53,8 +53,10 @@ class Recipe(BaseModel):
     @model_validator(mode="after")
     def _saved_model_must_load(self) -> Recipe:
         if self.save_model and any(s.kind in ("fold_bn", "equalize") for s in self.stages):
-            raise ValueError("save_model writes a model that must load as a Mobile-URSONet: leave fold_bn and "
-                             "equalize to the recipe that quantizes it")
+            raise ValueError(
+                "save_model writes a model that must load as a Mobile-URSONet: leave fold_bn and "
+                "equalize to the recipe that quantizes it"
+            )
         return self
 
 

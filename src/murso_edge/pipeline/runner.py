@@ -91,7 +91,6 @@ def _run_in(stage: Path, recipe: Recipe, model: MobileURSONet, meta, eval_data, 
         eval_data=eval_data,
         eval_batch_size=bs,
         calibration_data=cal_data,
-        calibration_source=recipe.calibration,
         evaluate_torch=evaluate_torch,
         evaluate_onnx=evaluate_onnx,
     )

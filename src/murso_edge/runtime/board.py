@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import functools
 import hashlib
 import hmac
 import io
@@ -87,20 +88,15 @@ class _Terminated(KeyboardInterrupt):
 RESIZE_METHODS = ("area", "pil_bilinear")
 
 
+@functools.lru_cache(maxsize=1)
 def _pil_resize_fn():
     """Pillow-exact antialiased bilinear resize (pure numpy): the bundle's own copy when run from a bundle, else the
     toolkit's. Sibling first, so a board with murso-edge installed does not import torch."""
-    fn = _LOADED.get("pil_resize")
-    if fn is None:
-        try:
-            from pil_resize import pil_resize as fn  # type: ignore[import-not-found]
-        except ImportError:
-            from murso_edge.data.pil_resize import pil_resize as fn
-        _LOADED["pil_resize"] = fn
-    return fn
-
-
-_LOADED: dict[str, Any] = {}
+    try:
+        from pil_resize import pil_resize  # type: ignore[import-not-found]
+    except ImportError:
+        from murso_edge.data.pil_resize import pil_resize
+    return pil_resize
 
 
 def preprocess(image: np.ndarray, width: int, height: int, mean, std, resize: str = "area") -> np.ndarray:

@@ -17,13 +17,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from murso_edge.data.augment import AugmentSpec
 from murso_edge.data.geometry import Camera
-from murso_edge.data.synthetic import SceneSpec, SyntheticDataset
+from murso_edge.data.synthetic import SPLIT_SEEDS, SceneSpec, SyntheticDataset
 from murso_edge.errors import UserError
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import StageContext, StageOutcome, StageSettings
 from murso_edge.train.engine import DistillSettings, FitState, FreezeBatchNorm, fit, make_optimizer
 
-RESERVED_SEEDS = (0, 1, 2, 3)  # reference training stream, val, calib, test
+RESERVED_SEEDS = tuple(sorted(set(SPLIT_SEEDS.values())))  # reference training stream, val, calib, test
 
 
 class _Strict(BaseModel):
