@@ -19,8 +19,8 @@ from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
 from murso_edge.model.ursonet import decode_orientation, decode_position
 from murso_edge.qat.check import describe_proto, describe_qdq, is_pow2
 from murso_edge.qat.export import export_qdq, scoped_name
-from murso_edge.qat.observers import ActivationObserver, end_calibration, pow2_scale_float
-from murso_edge.qat.pow2 import round_qdq_scales_pow2
+from murso_edge.qat.observers import ActivationObserver, WeightObserver, end_calibration, pow2_scale_float
+from murso_edge.qat.pow2 import best_offset, round_qdq_scales_pow2
 from murso_edge.qat.prepare import calibrate, convert, deployable_float, prepare_qat_model
 from murso_edge.qat.quantizer import MursoQuantizer, module_path
 from murso_edge.qat.scheme import QatScheme
@@ -131,6 +131,46 @@ def test_activation_observer_calibrates_minmax_then_follows_moving_average():
     s, z = obs.calculate_qparams()
     assert is_pow2(s.numpy()) and s.item() >= 3.0 / 255  # rounded up: the range [-1, 2] still fits
     assert int(z) == round(1.0 / s.item())
+
+
+def _outlier_data() -> np.ndarray:
+    """A million small values and one outlier: rounding *up* keeps the outlier and wastes resolution on the rest,
+    rounding to the nearest power in log2 is also too coarse; the best power of two clips the outlier."""
+    rng = np.random.default_rng(0)
+    return np.concatenate([rng.normal(0.0, 0.05, 1_000_000), [5.0]]).astype(np.float32)
+
+
+def _brute_force_pow2(x: np.ndarray, lo: int = -127, hi: int = 127) -> float:
+    """The 2^k (any k from 2^-16 to 2^2) with the smallest squared int8 quantization error, by exhaustive search."""
+    x = x.astype(np.float64)
+    errs = {k: np.square(np.clip(np.round(x / 2.0**k), lo, hi) * 2.0**k - x).sum() for k in range(-16, 3)}
+    return 2.0 ** min(errs, key=errs.get)
+
+
+def test_pow2_mse_rule_picks_the_power_of_two_with_least_error():
+    x = _outlier_data()
+    best = _brute_force_pow2(x)
+    up, nearest = pow2_scale_float(5.0 / 127), pow2_scale_float(5.0 / 127, "nearest")
+    assert best not in (up, nearest) and (up, nearest) == (2.0**-4, 2.0**-5)  # the case the rule exists for
+    # weights: the observer measures the error on the weights themselves
+    w_obs = WeightObserver(quant_min=-127, quant_max=127, dtype=torch.int8, qscheme=torch.per_tensor_symmetric,
+                           pow2=True, pow2_rounding="mse")  # fmt: skip
+    w_obs(torch.from_numpy(x))
+    assert w_obs.calculate_qparams()[0].item() == best
+    # activations: a min/max pass, then the error pass over the same calibration batches
+    a_obs = ActivationObserver(quant_min=-127, quant_max=127, dtype=torch.int8, qscheme=torch.per_tensor_symmetric,
+                               pow2=True, pow2_rounding="mse")  # fmt: skip
+    chunks = np.array_split(x, 4)
+    for c in chunks:
+        a_obs(torch.from_numpy(c))
+    assert a_obs.calculate_qparams()[0].item() == up  # before the error pass: rounded up
+    a_obs.start_mse()
+    for c in chunks:
+        a_obs(torch.from_numpy(c))
+    a_obs.finish_mse()
+    assert a_obs.calculate_qparams()[0].item() == best and a_obs.max_val.item() == 5.0
+    # the PTQ twin's rule on the same values
+    assert 2.0 ** best_offset(x, 5.0 / 127, 0, -127, 127) * up == best
 
 
 SCHEMES = {
@@ -271,6 +311,24 @@ def test_pow2_rounding_of_a_ptq_model_keeps_scales_consistent(tmp_path):
         assert np.abs(a - b).max() < 0.5 * (np.abs(a).max() + 1e-6)
 
 
+def test_pow2_mse_rounding_of_a_ptq_model_uses_calibration_images_and_stays_pow2(tmp_path):
+    proto = _ptq_model(tmp_path, per_channel=False, keep_float=[])
+    x = _batches(1, seed=9, bs=4)[0]
+    with pytest.raises(ValueError, match="calibration"):
+        round_qdq_scales_pow2(onnx.ModelProto.FromString(proto.SerializeToString()), "mse")
+    up, _ = round_qdq_scales_pow2(onnx.ModelProto.FromString(proto.SerializeToString()), "up")
+    rounded, counts = round_qdq_scales_pow2(proto, "mse", _batches(3))
+    onnx.checker.check_model(rounded)
+    after = describe_proto(rounded)
+    assert after["all_pow2"] and after["weight_scales_scalar"] and after["float_layers"] == []
+    assert sum(counts["activation_offsets"].values()) == counts["activations"]
+    up_s = {s["node"]: s["scale"] for s in describe_proto(up)["scales"]}
+    mse_s = {s["node"]: s["scale"] for s in after["scales"]}
+    assert all(mse_s[k] <= up_s[k] for k in up_s if k in mse_s)  # never coarser than rounding up
+    out = ort.InferenceSession(rounded.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"image": x})
+    assert all(np.isfinite(o).all() for o in out)
+
+
 def test_describe_qdq_reports_float_layers_and_per_channel_scales(tmp_path):
     d = describe_proto(_ptq_model(tmp_path, per_channel=True, keep_float=["features.0.0"]))
     assert d["float_layers"] == [STEM]
@@ -336,3 +394,55 @@ def test_qat_settings_refuse_batchnorm_freezing_and_recipes_parse():
         assert (qat[0].scheme.weights, qat[0].scheme.pow2) == (weights, pow2)
         assert all(p.weights.per_channel == (weights == "per_channel") for p in ptq)
         assert all(p.power_of_two == pow2 for p in ptq)
+
+
+def test_qat_under_torchrun_two_gloo_ranks_end_with_identical_weights(tiny_checkpoint, tmp_path):
+    """`torchrun --nproc_per_node 2 -m murso_edge.cli.main quantize` with a qat and a finetune stage: both ranks
+    train (DistributedDataParallel over gloo, each its own shard), gather their weight checksums, and agree; rank
+    0 alone writes the output (one report, the QAT artifact, no scratch left by rank 1)."""
+    import json
+    import socket
+    import subprocess
+    import sys
+
+    import yaml
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cal = tmp_path / "cal.yaml"
+    cal.write_text(yaml.safe_dump({"kind": "synthetic", "split": "calib", "n": 8}))
+    train = {"images": 16, "batch_size": 4, "optim": {"lr": 1e-4}}
+    recipe = {
+        "format_version": 2,
+        "model": {"path": str(tiny_checkpoint)},
+        "eval": {"n": 8},
+        "calibration": str(cal),
+        "stages": [
+            {"kind": "fold_bn"},
+            {"kind": "ptq", "name": "ptq"},
+            {"kind": "qat", "name": "qat", "scheme": {"weights": "per_tensor"}, **train},
+            {"kind": "finetune", **train},
+        ],
+        "output": str(tmp_path / "out"),
+    }
+    rec = tmp_path / "r.yaml"
+    rec.write_text(yaml.safe_dump(recipe))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(port), "-m", "murso_edge.cli.main", "quantize", "--recipe", str(rec)]  # fmt: skip
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    stages = {s["kind"]: s for s in report["stages"]}
+    for kind in ("qat", "finetune"):
+        d = stages[kind]["details"]["distributed"]
+        assert d["world_size"] == 2 and d["backend"] == "gloo", kind
+        sums = d["rank_weight_sha256"]
+        assert len(sums) == 2 and sums[0] == sums[1], kind
+        assert stages[kind]["details"]["images"] == 16  # 2 steps of 2 ranks x 4 images
+    assert {"ptq", "qat", "fp32"} <= set(report["candidates"])
+    assert sorted(x.name for x in (tmp_path / "out").iterdir() if x.suffix == ".onnx") == [
+        "model_fp32.onnx",
+        "model_ptq.onnx",
+        "model_qat.onnx",
+    ]

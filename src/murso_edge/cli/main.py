@@ -273,7 +273,8 @@ def quantize(
 
     cfg = load_recipe(recipe, set_)
     r = run_recipe(cfg, recipe)
-    _print_candidates(r, cfg.name, cfg.output)
+    if r is not None:  # None: a torchrun rank > 0, which trained its shard; rank 0 reports
+        _print_candidates(r, cfg.name, cfg.output)
 
 
 app.command("compress", help="Alias of quantize: run a recipe's stages.")(quantize)

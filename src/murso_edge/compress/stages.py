@@ -55,6 +55,8 @@ class PtqSettings(StageSettings):
     activations: ActivationSettings = ActivationSettings()
     calibration: CalibrationSettings = CalibrationSettings()
     power_of_two: bool = False  # round every Q/DQ scale to a power of two afterwards (DPU-style fixed point)
+    # up: 2^ceil (never clips), nearest: in log2, mse: the exponent with the least error on the calibration images
+    pow2_rounding: Literal["up", "nearest", "mse"] = "up"
     float_head_outputs: bool = True  # int8 head Gemms with float outputs (no 8-bit step on the pose)
     keep_float: list[str] = []  # module paths or glob patterns (e.g. "ori.*", "features.0.0")
     opset: int = Field(17, ge=13, le=21)
@@ -98,7 +100,8 @@ def run_ptq(cfg: PtqSettings, model: MobileURSONet, ctx: StageContext) -> StageO
     if cfg.power_of_two:
         from murso_edge.qat.pow2 import round_qdq_scales_pow2
 
-        proto, details["power_of_two"] = round_qdq_scales_pow2(proto)
+        batches = ctx.calibration_arrays(cfg.calibration.batch_size, "ptq") if cfg.pow2_rounding == "mse" else None
+        proto, details["power_of_two"] = round_qdq_scales_pow2(proto, cfg.pow2_rounding, batches)
     save_onnx_atomic(proto, out_path)
     scheme = {
         "engine": "onnxruntime.quantization (static, QDQ)",
@@ -106,6 +109,7 @@ def run_ptq(cfg: PtqSettings, model: MobileURSONet, ctx: StageContext) -> StageO
         "activations": f"{cfg.activations.dtype} {'symmetric' if cfg.activations.symmetric else 'asymmetric'}",
         "calibration": cfg.calibration.method,
         "power_of_two": cfg.power_of_two,
+        "pow2_rounding": cfg.pow2_rounding if cfg.power_of_two else None,
         "keep_float": cfg.keep_float,
     }
     return StageOutcome(

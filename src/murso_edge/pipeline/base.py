@@ -65,6 +65,15 @@ class StageContext:
     evaluate_torch: Callable[[torch.nn.Module, str], dict[str, Any]]
     evaluate_onnx: Callable[[Path, str], dict[str, Any]]
     used_names: set[str] = field(default_factory=set)
+    # under torchrun: this process's rank and the number of ranks. Rank 0 scores and writes; other ranks only
+    # take part in the training stages (finetune, qat) so that DistributedDataParallel averages over all of them.
+    rank: int = 0
+    world_size: int = 1
+
+    @property
+    def writes(self) -> bool:
+        """Whether this process scores models and writes artifacts (rank 0, or the only process)."""
+        return self.rank == 0
 
     @property
     def pre(self) -> Preprocessing:

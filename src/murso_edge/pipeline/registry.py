@@ -30,6 +30,10 @@ STAGES: dict[str, tuple[type[StageSettings], StageFn]] = {
 }
 
 
+# Under torchrun, ranks other than 0 follow the stages only to take part in training; a stage that writes an
+# artifact without training (and leaves the working model as it is) has nothing for them to do.
+FOLLOWER_SKIPS = frozenset({"ptq"})
+
 StageConfig = Annotated[Union[tuple(cls for cls, _ in STAGES.values())], Field(discriminator="kind")]  # noqa: UP007
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import platform
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -37,10 +38,11 @@ from murso_edge.model.checkpoint import load_checkpoint
 from murso_edge.model.ursonet import MobileURSONet, count_parameters
 from murso_edge.pipeline.base import Candidate, StageContext
 from murso_edge.pipeline.recipe import Recipe, input_paths
-from murso_edge.pipeline.registry import stage_function
+from murso_edge.pipeline.registry import FOLLOWER_SKIPS, stage_function
 from murso_edge.pipeline.report import REPORT_FORMAT, REPORT_VERSION, degradation, metrics_of, write_reports
 from murso_edge.runtime.ort import OrtPosePredictor, make_session
 from murso_edge.runtime.timing import time_interleaved
+from murso_edge.train.engine import join_process_group
 
 MODEL_FILE = "model.pt"
 
@@ -56,21 +58,58 @@ def _param_bytes_fp32(model: torch.nn.Module) -> int:
     return sum(p.numel() * p.element_size() for p in model.parameters())
 
 
-def run_recipe(recipe: Recipe, recipe_path: Path | str | None = None) -> dict[str, Any]:
-    """Run every stage and return report v2 (also written to ``<output>/report.json`` and ``report.md``)."""
+def run_recipe(recipe: Recipe, recipe_path: Path | str | None = None) -> dict[str, Any] | None:
+    """Run every stage and return report v2 (also written to ``<output>/report.json`` and ``report.md``).
+
+    Under ``torchrun --nproc_per_node N`` rank 0 does all of that; the other ranks (which return None) follow the
+    stages only to take part in the training ones (``finetune``, ``qat``) with DistributedDataParallel, each
+    rendering its own shard of every global batch."""
+    rank, size = join_process_group()
     torch.manual_seed(recipe.seed)
     np.random.seed(recipe.seed)
     cal_set = load_calibration(recipe.calibration) if recipe.calibration else None
     model, meta = load_checkpoint(recipe.model.path, recipe.model.bins)
     eval_data = open_dataset(recipe.eval.data, recipe.eval.split, meta, recipe.eval.n)
     cal_data = cal_set.dataset(meta) if cal_set is not None else None
+    if rank != 0:
+        _follow(recipe, model, meta, eval_data, cal_data, rank, size)
+        return None
     with staged_dir(recipe.output, inputs=input_paths(recipe, recipe_path), kind="quantize") as stage:
-        report = _run_in(stage, recipe, model, meta, eval_data, cal_data)
+        report = _run_in(stage, recipe, model, meta, eval_data, cal_data, size)
         write_reports(stage, report)
     return report
 
 
-def _run_in(stage: Path, recipe: Recipe, model: MobileURSONet, meta, eval_data, cal_data) -> dict[str, Any]:
+def _follow(recipe: Recipe, model: MobileURSONet, meta, eval_data, cal_data, rank: int, size: int) -> None:
+    """A rank > 0: run the stages that change the working model or train (not the ones that only write an
+    artifact), without scoring anything, in a scratch folder that is removed afterwards."""
+
+    def skip(*_args) -> None:
+        return None
+
+    with tempfile.TemporaryDirectory(prefix=f"murso-edge-rank{rank}-") as scratch:
+        ctx = StageContext(
+            meta=meta,
+            seed=recipe.seed,
+            stage_dir=Path(scratch),
+            baseline=model,
+            eval_data=eval_data,
+            eval_batch_size=recipe.eval.batch_size,
+            calibration_data=cal_data,
+            evaluate_torch=skip,
+            evaluate_onnx=skip,
+            rank=rank,
+            world_size=size,
+        )
+        working = model
+        for cfg in recipe.stages:
+            if cfg.kind not in FOLLOWER_SKIPS:
+                working = stage_function(cfg.kind)(cfg, working, ctx).model
+
+
+def _run_in(
+    stage: Path, recipe: Recipe, model: MobileURSONet, meta, eval_data, cal_data, size: int = 1
+) -> dict[str, Any]:
     pre, bs = meta.preprocessing, recipe.eval.batch_size
 
     def evaluate_torch(m: torch.nn.Module, label: str) -> dict[str, Any]:
@@ -93,6 +132,7 @@ def _run_in(stage: Path, recipe: Recipe, model: MobileURSONet, meta, eval_data, 
         calibration_data=cal_data,
         evaluate_torch=evaluate_torch,
         evaluate_onnx=evaluate_onnx,
+        world_size=size,
     )
     ctx.claim_name(FP32_CANDIDATE)
     working = model

@@ -12,30 +12,65 @@ Why custom observers rather than torchao's defaults:
 - **Power-of-two scales** (DPU / FINN style): ``calculate_qparams`` rounds the scale to 2^k and recomputes the zero
   point with it, so the training forward (FakeQuantize copies these qparams), ``convert_pt2e`` and the ONNX file all
   carry the same 2^k scale. Gradients pass straight through the rounding (the scale is a buffer, not learned).
+- **Choosing the exponent by error** (``pow2_rounding: mse``, what Vitis AI's quantizer does with its fix
+  position): rounding *up* never clips but can waste a whole bit of a tensor whose range is dominated by a few
+  outliers; the ``mse`` rule tries the exponents 2^ceil .. 2^(ceil - 3) and keeps the one with the smallest squared
+  quantization error, measured on the weights themselves, or on the calibration images for activations (a second
+  calibration pass, :func:`mse_pass`). The choice is an offset from 2^ceil(log2(range / q_max)), so it follows the
+  range while fine-tuning moves it.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torchao.quantization.pt2e import MovingAverageMinMaxObserver, MovingAveragePerChannelMinMaxObserver
 
 from murso_edge.qat.scheme import Pow2Rounding  # noqa: E402
+
+MSE_OFFSETS = (0, -1, -2, -3)  # exponents tried by the ``mse`` rule, relative to 2^ceil(log2 s)
 
 
 def pow2_scale(scale: torch.Tensor, rounding: Pow2Rounding = "up") -> torch.Tensor:
     """Round positive scales to powers of two: ``up`` (2^ceil(log2 s), never clips the observed range, at most one
     bit of resolution lost) or ``nearest`` in log2 (may clip up to ~29 % of the range, keeps more resolution)."""
     e = torch.log2(scale.double())
-    e = torch.ceil(e - 1e-9) if rounding == "up" else torch.round(e)
+    e = torch.round(e) if rounding == "nearest" else torch.ceil(e - 1e-9)  # ``mse`` starts from ``up``
     return torch.pow(2.0, e).to(scale.dtype)
+
+
+def quant_error(
+    x: torch.Tensor, scale: torch.Tensor, zero_point: torch.Tensor, quant_min: int, quant_max: int
+) -> torch.Tensor:
+    """Sum of squared fake-quantization errors of ``x`` with one per-tensor (scale, zero point)."""
+    q = torch.clamp(torch.round(x / scale) + zero_point, quant_min, quant_max)
+    return ((q - zero_point) * scale - x).double().pow(2).sum()
+
+
+def best_offset(
+    x: torch.Tensor, scale_up: torch.Tensor, min_val: torch.Tensor, quant_min: int, quant_max: int, symmetric: bool
+) -> int:
+    """The offset in :data:`MSE_OFFSETS` whose 2^k scale quantizes ``x`` with the smallest squared error."""
+    errs = []
+    for off in MSE_OFFSETS:
+        s = scale_up * 2.0**off
+        zp = _zero_point(s, min_val, quant_min, quant_max, symmetric)
+        errs.append(float(quant_error(x, s, zp, quant_min, quant_max)))
+    return MSE_OFFSETS[int(np.argmin(errs))]
+
+
+def _zero_point(s: torch.Tensor, min_val: torch.Tensor, quant_min: int, quant_max: int, symmetric: bool):
+    if symmetric:
+        return torch.zeros((), dtype=torch.int32) if quant_min < 0 else torch.full((), (quant_min + quant_max + 1) // 2)
+    return torch.clamp(torch.round(quant_min - torch.clamp(min_val, max=0.0) / s), quant_min, quant_max)
 
 
 def pow2_scale_float(scale: float, rounding: Pow2Rounding = "up") -> float:
     """:func:`pow2_scale` for one Python float (exact: ``math.ldexp`` builds 2^k without rounding error)."""
     e = math.log2(scale)
-    k = math.ceil(e - 1e-9) if rounding == "up" else round(e)
+    k = round(e) if rounding == "nearest" else math.ceil(e - 1e-9)
     return math.ldexp(1.0, int(k))
 
 
@@ -47,8 +82,9 @@ def _pow2_qparams(
     quant_max: int,
     symmetric: bool,
     rounding: Pow2Rounding,
+    offset: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    s = pow2_scale(scale, rounding)
+    s = pow2_scale(scale, rounding) * 2.0**offset
     if symmetric:  # zero point stays the dtype's centre (0 for int8)
         return s, zero_point
     zp = torch.clamp(torch.round(quant_min - torch.clamp(min_val, max=0.0) / s), quant_min, quant_max)
@@ -62,8 +98,17 @@ class ActivationObserver(MovingAverageMinMaxObserver):
         super().__init__(*args, **kwargs)
         self.pow2, self.pow2_rounding = pow2, pow2_rounding
         self.calibrating = True
+        self.offset = 0  # chosen exponent offset of the ``mse`` rule (0 until :func:`mse_pass` ran)
+        self._mse_errs: list[float] | None = None  # accumulating during the ``mse`` calibration pass
+
+    @property
+    def wants_mse(self) -> bool:
+        return self.pow2 and self.pow2_rounding == "mse"
 
     def forward(self, x_orig: torch.Tensor) -> torch.Tensor:
+        if self._mse_errs is not None and x_orig.numel():
+            self._accumulate_mse(x_orig.detach().to(self.min_val.dtype))
+            return x_orig
         if not self.calibrating or x_orig.numel() == 0:
             return super().forward(x_orig)
         x = x_orig.detach().to(self.min_val.dtype)
@@ -78,7 +123,29 @@ class ActivationObserver(MovingAverageMinMaxObserver):
         if not self.pow2:
             return s, zp
         sym = self.qscheme in (torch.per_tensor_symmetric, torch.per_channel_symmetric)
-        return _pow2_qparams(s, zp, self.min_val, self.quant_min, self.quant_max, sym, self.pow2_rounding)
+        return _pow2_qparams(s, zp, self.min_val, self.quant_min, self.quant_max, sym, self.pow2_rounding, self.offset)
+
+    def _raw_scale_up(self) -> tuple[torch.Tensor, bool]:
+        s, _ = MovingAverageMinMaxObserver.calculate_qparams(self)
+        sym = self.qscheme in (torch.per_tensor_symmetric, torch.per_channel_symmetric)
+        return pow2_scale(s, "up"), sym
+
+    def start_mse(self) -> None:
+        self._mse_errs = [0.0] * len(MSE_OFFSETS)
+
+    def _accumulate_mse(self, x: torch.Tensor) -> None:
+        s_up, sym = self._raw_scale_up()
+        for i, off in enumerate(MSE_OFFSETS):
+            s = s_up * 2.0**off
+            zp = _zero_point(s, self.min_val, self.quant_min, self.quant_max, sym)
+            self._mse_errs[i] += float(quant_error(x, s, zp, self.quant_min, self.quant_max))
+
+    def finish_mse(self) -> int:
+        """Keep the offset with the smallest accumulated error; returns it."""
+        errs, self._mse_errs = self._mse_errs, None
+        if errs is not None:
+            self.offset = MSE_OFFSETS[int(np.argmin(errs))]
+        return self.offset
 
 
 class WeightObserver(MovingAverageMinMaxObserver):
@@ -88,13 +155,22 @@ class WeightObserver(MovingAverageMinMaxObserver):
         kwargs["averaging_constant"] = 1.0
         super().__init__(*args, **kwargs)
         self.pow2, self.pow2_rounding = pow2, pow2_rounding
+        self.last: torch.Tensor | None = None  # the weights last observed, for the ``mse`` exponent choice
+
+    def forward(self, x_orig: torch.Tensor) -> torch.Tensor:
+        if self.pow2 and self.pow2_rounding == "mse":
+            self.last = x_orig.detach().to(self.min_val.dtype)
+        return super().forward(x_orig)
 
     @torch.jit.export
     def calculate_qparams(self) -> tuple[torch.Tensor, torch.Tensor]:
         s, zp = super().calculate_qparams()
         if not self.pow2:
             return s, zp
-        return _pow2_qparams(s, zp, self.min_val, self.quant_min, self.quant_max, True, self.pow2_rounding)
+        offset = 0
+        if self.pow2_rounding == "mse" and self.last is not None:
+            offset = best_offset(self.last, pow2_scale(s, "up"), self.min_val, self.quant_min, self.quant_max, True)
+        return _pow2_qparams(s, zp, self.min_val, self.quant_min, self.quant_max, True, self.pow2_rounding, offset)
 
 
 class PerChannelWeightObserver(MovingAveragePerChannelMinMaxObserver):
@@ -111,6 +187,10 @@ class PerChannelWeightObserver(MovingAveragePerChannelMinMaxObserver):
         if not self.pow2:
             return s, zp
         return _pow2_qparams(s, zp, self.min_val, self.quant_min, self.quant_max, True, self.pow2_rounding)
+
+
+def activation_observers(model: torch.nn.Module) -> list[ActivationObserver]:
+    return [m for m in model.modules() if isinstance(m, ActivationObserver)]
 
 
 def end_calibration(model: torch.nn.Module) -> int:

@@ -5,10 +5,14 @@ arbitrary scales; this rewrites them on the ``onnx.ModelProto``, consistently:
 
 - **activations** (QuantizeLinear / DequantizeLinear pairs sharing one scale initializer): s' = 2^ceil(log2 s) by
   default ("up": the calibrated range still fits, so nothing new clips; at most one bit of resolution is lost),
-  or to the nearest power in log2 ("nearest"). An asymmetric (uint8) zero point is recomputed so the range's
-  lower end stays where it was: z' = round(z s / s').
-- **weights** (DequantizeLinear of an int8 initializer): the scale is rounded the same way and the stored integers
-  are re-quantized from the float weights they encode, w' = clip(round((w - z) s / s'), -127, 127).
+  or to the nearest power in log2 ("nearest"), or ("mse", Vitis AI's rule for its fix position) to whichever of
+  2^ceil .. 2^(ceil - 3) gives the smallest squared quantization error on the calibration images: the QDQ model
+  runs once over them with every quantized activation exposed (values as this model computes them, upstream
+  quantization included). An asymmetric (uint8) zero point is recomputed so the range's lower end stays where it
+  was: z' = round(z s / s').
+- **weights** (DequantizeLinear of an int8 initializer): the scale is rounded the same way (``mse``: the error is
+  measured on the weights themselves) and the stored integers are re-quantized from the float weights they
+  encode, w' = clip(round((w - z) s / s'), -127, 127).
 - **biases** (DequantizeLinear of an int32 initializer): the scale must stay s_in' * s_w' (the accumulator's
   scale, a power of two again), so it is recomputed from the rounded input and weight scales, and the integers
   re-quantized.
@@ -16,13 +20,14 @@ arbitrary scales; this rewrites them on the ``onnx.ModelProto``, consistently:
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
 import onnx
 from onnx import numpy_helper
 
-from murso_edge.qat.observers import Pow2Rounding
+from murso_edge.qat.observers import MSE_OFFSETS, Pow2Rounding
 
 LAYER_OPS = ("Conv", "Gemm", "MatMul")
 
@@ -30,8 +35,69 @@ LAYER_OPS = ("Conv", "Gemm", "MatMul")
 def pow2_array(scale: np.ndarray, rounding: Pow2Rounding = "up") -> np.ndarray:
     """Round positive scales to exact powers of two (``np.ldexp`` builds them without rounding error)."""
     e = np.log2(scale.astype(np.float64))
-    k = np.ceil(e - 1e-9) if rounding == "up" else np.round(e)
+    k = np.round(e) if rounding == "nearest" else np.ceil(e - 1e-9)
     return np.ldexp(1.0, k.astype(np.int32)).astype(scale.dtype)
+
+
+def _sq_error(x: np.ndarray, s: float, z: int, lo: int, hi: int) -> float:
+    q = np.clip(np.round(x / s) + z, lo, hi)
+    return float(np.square((q - z) * s - x, dtype=np.float64).sum())
+
+
+def best_offset(x: np.ndarray, s_old: float, z_old: int, lo: int, hi: int) -> int:
+    """The offset in MSE_OFFSETS from 2^ceil(log2 s_old) with the smallest squared error on ``x``; an asymmetric
+    zero point follows the scale as in the rewrite (z' = round(z s / s'))."""
+    s_up = float(pow2_array(np.asarray(s_old, np.float64), "up"))
+    errs = []
+    for off in MSE_OFFSETS:
+        s = s_up * 2.0**off
+        z = int(np.clip(np.round(z_old * s_old / s), lo, hi)) if z_old else 0
+        errs.append(_sq_error(x, s, z, lo, hi))
+    return MSE_OFFSETS[int(np.argmin(errs))]
+
+
+def activation_offsets(proto: onnx.ModelProto, batches: Iterable[np.ndarray]) -> dict[str, int]:
+    """For every activation scale initializer of a QDQ model: the ``mse`` offset, from the float values its
+    QuantizeLinear nodes receive over ``batches`` (one onnxruntime pass with those tensors as extra outputs)."""
+    import onnxruntime as ort
+
+    g = proto.graph
+    inits = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+    groups: dict[str, list[str]] = {}  # scale initializer -> tensors quantized with it
+    zp: dict[str, tuple[int, int, int]] = {}
+    for n in g.node:
+        if n.op_type == "QuantizeLinear" and n.input[0] not in inits:
+            groups.setdefault(n.input[1], []).append(n.input[0])
+            z = inits[n.input[2]] if len(n.input) > 2 else np.zeros((), np.uint8)
+            info = np.iinfo(z.dtype)
+            lo, hi = (-127, 127) if z.dtype == np.int8 else (info.min, info.max)
+            zp[n.input[1]] = (int(z), lo, hi)
+    probe = onnx.ModelProto()
+    probe.CopyFrom(proto)
+    have = {o.name for o in probe.graph.output}
+    for name in sorted({t for ts in groups.values() for t in ts} - have):
+        probe.graph.output.append(onnx.helper.make_empty_tensor_value_info(name))
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL  # the tensors must stay visible
+    sess = ort.InferenceSession(probe.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+    names = [o.name for o in sess.get_outputs()]
+    errs = {k: np.zeros(len(MSE_OFFSETS)) for k in groups}
+    feed = sess.get_inputs()[0].name
+    seen = 0
+    for x in batches:
+        out = dict(zip(names, sess.run(names, {feed: x}), strict=True))
+        seen += len(x)
+        for s_name, tensors in groups.items():
+            s_old = float(inits[s_name])
+            s_up = float(pow2_array(np.asarray(s_old, np.float64), "up"))
+            z_old, lo, hi = zp[s_name]
+            for i, off in enumerate(MSE_OFFSETS):
+                s = s_up * 2.0**off
+                z = int(np.clip(np.round(z_old * s_old / s), lo, hi)) if z_old else 0
+                errs[s_name][i] += sum(_sq_error(out[t], s, z, lo, hi) for t in tensors)
+    if seen == 0:
+        raise ValueError("pow2 'mse' rounding needs calibration images; none were given")
+    return {k: MSE_OFFSETS[int(np.argmin(e))] for k, e in errs.items()}
 
 
 def _bypass_identities(g: onnx.GraphProto) -> int:
@@ -79,10 +145,10 @@ def _unshare_biases(g: onnx.GraphProto) -> int:
 
 
 def round_qdq_scales_pow2(
-    proto: onnx.ModelProto, rounding: Pow2Rounding = "up"
+    proto: onnx.ModelProto, rounding: Pow2Rounding = "up", batches: Iterable[np.ndarray] | None = None
 ) -> tuple[onnx.ModelProto, dict[str, Any]]:
     """Rewrite every Q/DQ scale of ``proto`` (in place) to a power of two; returns ``proto`` and counts of what
-    was rewritten.
+    was rewritten. ``rounding="mse"`` needs ``batches`` (pre-processed calibration images) for the activations.
 
     Example::
 
@@ -91,6 +157,11 @@ def round_qdq_scales_pow2(
         {'activations': 65, 'weights': 54, 'biases': 54, 'identities_removed': 39, 'rounding': 'up'}
     """
     g = proto.graph
+    offsets: dict[str, int] = {}
+    if rounding == "mse":
+        if batches is None:
+            raise ValueError("pow2 'mse' rounding needs calibration batches")
+        offsets = activation_offsets(proto, batches)
     removed = _bypass_identities(g)
     _unshare_biases(g)
     inits = {i.name: i for i in g.initializer}
@@ -122,7 +193,7 @@ def round_qdq_scales_pow2(
         if len(zps) != 1:
             raise ValueError(f"activation scale {s_name!r} is used with several zero points {sorted(zps)}")
         s_old = arr(s_name)
-        s_new = pow2_array(s_old, rounding)
+        s_new = pow2_array(s_old, rounding) * np.asarray(2.0 ** offsets.get(s_name, 0), s_old.dtype)
         (z_name,) = zps
         if z_name:
             z_old = arr(z_name)
@@ -149,6 +220,10 @@ def round_qdq_scales_pow2(
             lo, hi = np.iinfo(np.int32).min, np.iinfo(np.int32).max
         else:
             s_new = pow2_array(s_old, rounding)
+            if rounding == "mse" and s_old.size == 1:
+                lo_w, hi_w = (-127, 127) if q_old.dtype == np.int8 else (0, 255)
+                off = best_offset(real, float(s_old), int(z_old.reshape(-1)[0]), lo_w, hi_w)
+                s_new = s_new * np.asarray(2.0**off, s_old.dtype)
             n_w += 1
             lo, hi = (-127, 127) if q_old.dtype == np.int8 else (0, 255)
         if s_new.size != s_old.size:
@@ -159,6 +234,8 @@ def round_qdq_scales_pow2(
         put(s_name, s_new.astype(s_old.dtype))
         new_scale[s_name] = s_new.astype(s_old.dtype)
     counts = {"activations": len(act_groups), "weights": n_w, "biases": n_b, "identities_removed": removed}
+    if offsets:
+        counts["activation_offsets"] = {str(k): sum(1 for v in offsets.values() if v == k) for k in MSE_OFFSETS}
     return proto, {**counts, "rounding": rounding}
 
 

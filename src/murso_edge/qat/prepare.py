@@ -30,7 +30,7 @@ from torchao.quantization.pt2e.quantize_pt2e import convert_pt2e, prepare_qat_pt
 
 from murso_edge.compress.fold import fold_batchnorm
 from murso_edge.model.ursonet import MobileURSONet, ModelConfig, decode_orientation, decode_position
-from murso_edge.qat.observers import ActivationObserver, end_calibration
+from murso_edge.qat.observers import ActivationObserver, activation_observers, end_calibration
 from murso_edge.qat.quantizer import MursoQuantizer
 from murso_edge.qat.scheme import QatScheme
 
@@ -65,20 +65,42 @@ def prepare_qat_model(
 def calibrate(prepared: torch.fx.GraphModule, batches: Iterable[np.ndarray], ema: float = 0.01) -> int:
     """Set every observer's range from float activations (fake quantization off, as onnxruntime's MinMax
     calibrator sees them), then switch activation observers to a moving average with constant ``ema`` for
-    fine-tuning. Returns the number of images seen."""
+    fine-tuning. Observers with ``pow2_rounding: mse`` then pick their exponent in a second pass over the same
+    images (:func:`mse_pass`). Returns the number of images seen."""
     prepared.apply(disable_fake_quant)
+    batches = [torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)) for x in batches]
     n = 0
     for x in batches:
-        prepared(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)))
+        prepared(x)
         n += len(x)
     if n == 0:
         raise ValueError("calibration saw no images")
+    mse_pass(prepared, batches)
     prepared.apply(enable_fake_quant)
     end_calibration(prepared)
     for m in prepared.modules():
         if isinstance(m, ActivationObserver):
             m.averaging_constant = ema
     return n
+
+
+@torch.no_grad()
+def mse_pass(prepared: torch.fx.GraphModule, batches: list[torch.Tensor]) -> dict[int, int]:
+    """For activation observers with ``pow2_rounding: mse``: accumulate, over the calibration images, the squared
+    quantization error of each candidate exponent (ranges already fixed by the min/max pass; float activations
+    flow on, fake quantization stays off) and keep the best. Returns how many observers chose each offset."""
+    chosen: dict[int, int] = {}
+    observers = [o for o in activation_observers(prepared) if o.wants_mse]
+    if not observers:
+        return chosen
+    for o in observers:
+        o.start_mse()
+    for x in batches:
+        prepared(x)
+    for o in observers:
+        off = o.finish_mse()
+        chosen[off] = chosen.get(off, 0) + 1
+    return chosen
 
 
 def freeze_observers(model: nn.Module) -> None:

@@ -16,8 +16,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, model_validator
 
 # kept here (not imported from observers) so that parsing a recipe does not import torchao
-Pow2Rounding = Literal["up", "nearest"]
-
+Pow2Rounding = Literal["up", "nearest", "mse"]
 
 
 class QatScheme(BaseModel):

@@ -23,6 +23,7 @@ from murso_edge.export.artifacts import artifact_filename
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
 from murso_edge.qat.scheme import QatScheme
+from murso_edge.train.engine import ranks_weight_sha256
 from murso_edge.train.finetune import FitSettings, finetune_model
 
 
@@ -88,6 +89,7 @@ def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tupl
         )
     freeze_observers(prepared)
     details = {
+        "distributed": ranks_weight_sha256(prepared),
         "scheme": cfg.scheme.describe(),
         "batchnorm": "folded before export",
         "quantized_layers": len(quantizer.quantized),
@@ -111,6 +113,8 @@ def run_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> StageO
 
     name = ctx.claim_name(cfg.name or "qat")
     fq, details = train_qat(cfg, model, ctx)
+    if not ctx.writes:  # a torchrun follower: it trained its shard; rank 0 scores and writes the artifact
+        return StageOutcome(model=model, details=details, changed=False)
     torch_metrics = ctx.evaluate_torch(fq, f"{name} (torch fake-quant)")
     meta = dataclasses.replace(ctx.meta, model=model.config)
     path = ctx.stage_dir / artifact_filename(name)

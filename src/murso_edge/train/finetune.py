@@ -21,7 +21,14 @@ from murso_edge.data.synthetic import SPLIT_SEEDS, SceneSpec, SyntheticDataset
 from murso_edge.errors import UserError
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import StageContext, StageOutcome, StageSettings
-from murso_edge.train.engine import DistillSettings, FitState, FreezeBatchNorm, fit, make_optimizer
+from murso_edge.train.engine import (
+    DistillSettings,
+    FitState,
+    FreezeBatchNorm,
+    fit,
+    make_optimizer,
+    ranks_weight_sha256,
+)
 
 RESERVED_SEEDS = tuple(sorted(set(SPLIT_SEEDS.values())))  # reference training stream, val, calib, test
 
@@ -143,7 +150,8 @@ def run_finetune(cfg: FinetuneSettings, model: MobileURSONet, ctx: StageContext)
     student = copy.deepcopy(model)
     state = finetune_model(cfg, student, ctx, student.config)
     student.eval()
-    return StageOutcome(
-        model=student,
-        details={"images": state.images_seen, "wall_s": round(state.wall_s, 1), "distill": cfg.distill is not None},
-    )
+    details = {"images": state.images_seen, "wall_s": round(state.wall_s, 1), "distill": cfg.distill is not None}
+    dist = ranks_weight_sha256(student)
+    if dist is not None:
+        details["distributed"] = dist
+    return StageOutcome(model=student, details=details)

@@ -34,7 +34,7 @@ from murso_edge.model.checkpoint import (
     save_checkpoint,
 )
 from murso_edge.model.ursonet import MobileURSONet, encode_position
-from murso_edge.train.engine import FitHooks, FitState, fit, make_optimizer
+from murso_edge.train.engine import FitHooks, FitState, fit, join_process_group, make_optimizer, ranks_weight_sha256
 from murso_edge.train.recipe import TrainRecipe
 
 
@@ -225,7 +225,7 @@ def train(
         worker_init=worker_init,
     )
     if size > 1:
-        meta.training = {**_training_meta(recipe, state), "distributed": _ranks_agree(model, size)}
+        meta.training = {**_training_meta(recipe, state), "distributed": ranks_weight_sha256(model)}
         if rank != 0:
             return last
     if state.images_seen >= recipe.total_images:
@@ -240,31 +240,7 @@ def train(
 
 def _init_distributed(recipe: TrainRecipe) -> tuple[int, int]:
     """Join the process group torchrun describes (WORLD_SIZE > 1): gloo on CPU, nccl on CUDA."""
-    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
-        return 0, 1
-    import torch.distributed as dist
-
-    if not dist.is_initialized():
-        cuda = recipe.device in ("auto", "cuda") and torch.cuda.is_available()
-        if cuda:  # one GPU per rank: "cuda" below then means this rank's device
-            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-        dist.init_process_group("nccl" if cuda else "gloo")
-    return dist.get_rank(), dist.get_world_size()
-
-
-def _ranks_agree(model: torch.nn.Module, size: int) -> dict[str, Any]:
-    """Every rank's checksum of its trainable weights, gathered: DDP keeps them identical (BatchNorm running
-    statistics are rank 0's, broadcast before each forward), and the checkpoint records that it did."""
-    import hashlib
-
-    import torch.distributed as dist
-
-    h = hashlib.sha256()
-    for v in model.parameters():
-        h.update(v.detach().cpu().contiguous().numpy().tobytes())
-    sums: list[Any] = [None] * size
-    dist.all_gather_object(sums, h.hexdigest())
-    return {"world_size": size, "backend": dist.get_backend(), "rank_weight_sha256": sums}
+    return join_process_group(cuda=recipe.device in ("auto", "cuda") and torch.cuda.is_available())
 
 
 def _tty() -> bool:
