@@ -446,3 +446,42 @@ def test_qat_under_torchrun_two_gloo_ranks_end_with_identical_weights(tiny_check
         "model_ptq.onnx",
         "model_qat.onnx",
     ]
+
+
+def test_fake_quant_trains_the_int32_bias_the_artifact_carries():
+    """PT2E leaves biases float while training and rounds them to int32 (scale s_in * s_w) only at convert; with
+    non-zero biases that step made the fake-quantized model and the artifact disagree. Here the training forward
+    uses the int32 bias: each bias quantizer's output is round(b / (s_in s_w)) * s_in s_w, computed by hand from
+    its input and weight quantizers' scales, and the prepared graph computes what the converted one does."""
+    from murso_edge.qat.prepare import BiasFakeQuantize
+
+    torch.manual_seed(3)
+    model = MobileURSONet(bins=4, position_encoding="uv_logz").eval()
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.bias.uniform_(-0.5, 0.5)
+    prepared, _ = prepare_qat_model(model, QatScheme(weights="per_tensor"), (H, W))
+    calibrate(prepared, _batches(2))
+    converted = convert(prepared)  # freezes the observers, as the qat stage does before scoring
+    bias_fqs = [m for m in prepared.modules() if isinstance(m, BiasFakeQuantize)]
+    assert len(bias_fqs) == N_CONV + N_LINEAR
+    checked = 0
+    for node in prepared.graph.nodes:
+        mod = getattr(prepared, str(node.target), None) if node.op == "call_module" else None
+        if not isinstance(mod, BiasFakeQuantize):
+            continue
+        b = prepared.get_parameter(str(node.args[0].target))
+        act, w = mod.obs_or_fqs
+        # in float32, as the artifact stores the scale and onnxruntime's QuantizeLinear computes: round(b / s) * s
+        s = np.float32(act.scale.reshape(-1)[0].item()) * np.float32(w.scale.reshape(-1)[0].item())
+        want = np.round(b.detach().numpy() / s) * s
+        np.testing.assert_allclose(mod(b).detach().numpy(), want, rtol=0, atol=1e-7)
+        checked += 1
+    assert checked == len(bias_fqs)
+    x = torch.from_numpy(_batches(1, seed=5, bs=6)[0])
+    with torch.no_grad():
+        f_pos, f_ori = prepared(x)
+        t_pos, t_ori = converted(x)
+    np.testing.assert_allclose(f_pos.numpy(), t_pos.numpy(), rtol=0, atol=1e-4)
+    np.testing.assert_allclose(f_ori.numpy(), t_ori.numpy(), rtol=0, atol=1e-4)

@@ -14,6 +14,12 @@ BatchNorm is folded *before* ``torch.export`` rather than trained with PT2E's fu
 
 Dropout (the orientation head's, p = 0.2) is removed for the same reason: its 1/(1-p) training-time scaling would
 also widen the range the orientation Gemm's input observer learns.
+
+Biases are fake-quantized too (:class:`BiasFakeQuantize`): PT2E's derived-qparams observer for a bias passes it
+through in float while training, and only ``convert_pt2e`` rounds it to int32 at s_in * s_w. With 8-bit input
+and weight scales that step is coarse (about 1e-3 on activations of order 1): the float-bias network and the
+artifact then round ~0.2 % of every layer's activations to a neighbouring level, which compounds into a torch vs
+onnxruntime ESA gap of 1-3 %. Training against the int32 bias removes that gap.
 """
 
 from __future__ import annotations
@@ -25,7 +31,12 @@ from collections.abc import Iterable
 import numpy as np
 import torch
 from torch import nn
-from torchao.quantization.pt2e import disable_fake_quant, disable_observer, enable_fake_quant
+from torchao.quantization.pt2e import (
+    DerivedObserverOrFakeQuantize,
+    disable_fake_quant,
+    disable_observer,
+    enable_fake_quant,
+)
 from torchao.quantization.pt2e.quantize_pt2e import convert_pt2e, prepare_qat_pt2e
 
 from murso_edge.compress.fold import fold_batchnorm
@@ -47,6 +58,41 @@ def deployable_float(model: MobileURSONet) -> MobileURSONet:
     return m.eval()
 
 
+class BiasFakeQuantize(DerivedObserverOrFakeQuantize):
+    """A bias's derived int32 quantization (scale s_in * s_w, zero point 0) applied in the training forward, with a
+    straight-through gradient; ``convert_pt2e`` treats it as the derived observer it extends."""
+
+    enabled: bool = True
+
+    @classmethod
+    def replacing(cls, obs: DerivedObserverOrFakeQuantize) -> BiasFakeQuantize:
+        return cls(obs.dtype, obs.obs_or_fqs, obs.derive_qparams_fn, obs.quant_min, obs.quant_max, obs.qscheme,
+                   obs.ch_axis)  # fmt: skip
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.enabled:
+            return x
+        scale, _ = self.calculate_qparams()
+        q = torch.clamp(torch.round(x / scale), self.quant_min, self.quant_max) * scale
+        return x + (q - x).detach()
+
+
+def _fake_quantize_biases(prepared: torch.fx.GraphModule) -> int:
+    """Swap every derived (bias) observer of a prepared graph for :class:`BiasFakeQuantize`; returns how many."""
+    n = 0
+    for name, mod in list(prepared.named_children()):
+        if type(mod) is DerivedObserverOrFakeQuantize and mod.dtype == torch.int32:
+            setattr(prepared, name, BiasFakeQuantize.replacing(mod))
+            n += 1
+    return n
+
+
+def _set_bias_fake_quant(model: nn.Module, enabled: bool) -> None:
+    for m in model.modules():
+        if isinstance(m, BiasFakeQuantize):
+            m.enabled = enabled
+
+
 def prepare_qat_model(
     model: MobileURSONet, scheme: QatScheme, input_hw: tuple[int, int]
 ) -> tuple[torch.fx.GraphModule, MursoQuantizer]:
@@ -58,6 +104,7 @@ def prepare_qat_model(
     gm = torch.export.export(float_model, (example,), dynamic_shapes=({0: batch},)).module()
     quantizer = MursoQuantizer(scheme)
     prepared = prepare_qat_pt2e(gm, quantizer)
+    _fake_quantize_biases(prepared)
     return prepared, quantizer
 
 
@@ -68,6 +115,7 @@ def calibrate(prepared: torch.fx.GraphModule, batches: Iterable[np.ndarray], ema
     fine-tuning. Observers with ``pow2_rounding: mse`` then pick their exponent in a second pass over the same
     images (:func:`mse_pass`). Returns the number of images seen."""
     prepared.apply(disable_fake_quant)
+    _set_bias_fake_quant(prepared, False)
     batches = [torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)) for x in batches]
     n = 0
     for x in batches:
@@ -77,6 +125,7 @@ def calibrate(prepared: torch.fx.GraphModule, batches: Iterable[np.ndarray], ema
         raise ValueError("calibration saw no images")
     mse_pass(prepared, batches)
     prepared.apply(enable_fake_quant)
+    _set_bias_fake_quant(prepared, True)
     end_calibration(prepared)
     for m in prepared.modules():
         if isinstance(m, ActivationObserver):
