@@ -198,6 +198,16 @@ def test_set_reaches_into_the_stage_list(stages_run, tmp_path):
     assert rep2["candidates"]["int8"]["sha256"] == rep["candidates"]["int8"]["sha256"]  # same seed, same bytes
 
 
+def test_final_must_name_a_candidate(tmp_path):
+    rec = _write(tmp_path, "bad", {"format_version": 2, "stages": [{"kind": "ptq", "name": "a"}], "final": "b",
+                                   "output": str(tmp_path / "o")})  # fmt: skip
+    r = _run(rec)
+    assert r.exit_code == 2, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "bad.yaml" in lines[0] and "final" in lines[0] and "'a'" in lines[0], r.output
+    assert not (tmp_path / "o").exists()
+
+
 @pytest.mark.parametrize(
     "stage, needle",
     [

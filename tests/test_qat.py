@@ -425,6 +425,7 @@ def test_qat_under_torchrun_two_gloo_ranks_end_with_identical_weights(tiny_check
             {"kind": "finetune", **train},
         ],
         "output": str(tmp_path / "out"),
+        "final": "ptq",  # not the last candidate: the report's top level describes the one the recipe names
     }
     rec = tmp_path / "r.yaml"
     rec.write_text(yaml.safe_dump(recipe))
@@ -441,6 +442,7 @@ def test_qat_under_torchrun_two_gloo_ranks_end_with_identical_weights(tiny_check
         assert len(sums) == 2 and sums[0] == sums[1], kind
         assert stages[kind]["details"]["images"] == 16  # 2 steps of 2 ranks x 4 images
     assert {"ptq", "qat", "fp32"} <= set(report["candidates"])
+    assert report["final"] == "ptq" and report["esa"] == report["candidates"]["ptq"]["metrics"]["esa"]
     assert sorted(x.name for x in (tmp_path / "out").iterdir() if x.suffix == ".onnx") == [
         "model_fp32.onnx",
         "model_ptq.onnx",

@@ -49,6 +49,19 @@ class Recipe(BaseModel):
     # also write the final working model as a weights-only checkpoint (``model.pt``, format v2: a pruned or
     # fine-tuned float model that later recipes can start from)
     save_model: bool = False
+    # the candidate the report's top-level figures describe (and gate / export take by default); None: the last
+    # candidate a stage wrote (fp32 when no stage writes one)
+    final: str | None = None
+
+    @model_validator(mode="after")
+    def _final_is_a_candidate(self) -> Recipe:
+        if self.final is None:
+            return self
+        defaults = {"ptq": "int8", "qat": "qat"}
+        names = {"fp32"} | {s.name or defaults[s.kind] for s in self.stages if s.kind in defaults}
+        if self.final not in names:
+            raise ValueError(f"{self.final!r} is not a candidate of this recipe (candidates: {sorted(names)})")
+        return self
 
     @model_validator(mode="after")
     def _saved_model_must_load(self) -> Recipe:

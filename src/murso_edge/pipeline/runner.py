@@ -172,7 +172,7 @@ def _run_in(
     save_onnx_atomic(prune_unused(export_onnx(working, fp32_meta, opset)), fp32_path)
     fp32 = Candidate(FP32_CANDIDATE, "fp32", fp32_path, {"engine": "torch.onnx (TorchScript) export, float32"})
     all_cands = [(fp32, len(recipe.stages) - 1), *candidates]
-    final = candidates[-1][0].name if candidates else FP32_CANDIDATE
+    final = recipe.final or (candidates[-1][0].name if candidates else FP32_CANDIDATE)
 
     lat = recipe.latency
     x1 = np.zeros((1, 3, pre.input_height, pre.input_width), np.float32)
