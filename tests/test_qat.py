@@ -487,3 +487,13 @@ def test_fake_quant_trains_the_int32_bias_the_artifact_carries():
         t_pos, t_ori = converted(x)
     np.testing.assert_allclose(f_pos.numpy(), t_pos.numpy(), rtol=0, atol=1e-4)
     np.testing.assert_allclose(f_ori.numpy(), t_ori.numpy(), rtol=0, atol=1e-4)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU-only machine's answers")
+def test_finetune_device_on_a_machine_without_gpu():
+    from murso_edge.errors import UserError
+    from murso_edge.train.finetune import resolve_device
+
+    assert resolve_device("cpu") == "cpu" and resolve_device("auto") == "cpu"
+    with pytest.raises(UserError, match="field 'device'"):
+        resolve_device("cuda")

@@ -64,7 +64,8 @@ def run_recipe(recipe: Recipe, recipe_path: Path | str | None = None) -> dict[st
     Under ``torchrun --nproc_per_node N`` rank 0 does all of that; the other ranks (which return None) follow the
     stages only to take part in the training ones (``finetune``, ``qat``) with DistributedDataParallel, each
     rendering its own shard of every global batch."""
-    rank, size = join_process_group()
+    gpu = torch.cuda.is_available() and any(getattr(s, "device", "cpu") != "cpu" for s in recipe.stages)
+    rank, size = join_process_group(cuda=gpu)
     torch.manual_seed(recipe.seed)
     np.random.seed(recipe.seed)
     cal_set = load_calibration(recipe.calibration) if recipe.calibration else None

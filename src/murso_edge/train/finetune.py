@@ -66,6 +66,20 @@ class FitSettings(_Strict):
     freeze_bn_after_images: int | None = Field(None, ge=0)
     beta: float = Field(1.0, ge=0)
     threads: int | None = Field(None, ge=1)
+    # where the fine-tuning runs; the stage's model comes back to the CPU afterwards (export and onnxruntime
+    # scoring are CPU work). Under torchrun with cuda: one GPU per rank (LOCAL_RANK), nccl.
+    device: Literal["cpu", "cuda", "auto"] = "cpu"
+
+
+def resolve_device(name: str) -> str:
+    """``auto``: cuda when torch sees a GPU, else cpu; ``cuda`` without one is the recipe's mistake."""
+    if name == "cpu":
+        return "cpu"
+    if torch.cuda.is_available():
+        return "cuda"
+    if name == "cuda":
+        raise UserError("field 'device': cuda was asked for but torch sees no CUDA device")
+    return "cpu"
 
 
 class FinetuneSettings(FitSettings, StageSettings):
@@ -118,13 +132,18 @@ def finetune_model(
     if settings.threads:
         torch.set_num_threads(settings.threads)
     torch.manual_seed(ctx.seed)
+    device = resolve_device(settings.device)
+    teacher = ctx.baseline if settings.distill is not None else None
+    if device != "cpu":
+        model.to(device)  # before the optimiser is built, so it holds the device's parameters
+        teacher = copy.deepcopy(teacher).to(device) if teacher is not None else None  # the baseline stays put
     opt = make_optimizer(
         model, settings.optim.name, settings.optim.lr, settings.optim.weight_decay, settings.optim.momentum
     )
     cbs = list(callbacks)
     if settings.freeze_bn_after_images is not None:
         cbs.append(FreezeBatchNorm(settings.freeze_bn_after_images))
-    return fit(
+    state = fit(
         model,
         synthetic_stream(settings, ctx),
         opt,
@@ -133,7 +152,7 @@ def finetune_model(
         total_images=settings.images,
         batch_size=settings.batch_size,
         callbacks=cbs,
-        teacher=ctx.baseline if settings.distill is not None else None,
+        teacher=teacher,
         teacher_config=ctx.baseline.config,
         distill=settings.distill,
         beta=settings.beta,
@@ -143,7 +162,11 @@ def finetune_model(
         train_mode=train_mode,
         progress=progress,
         worker_init=worker_init,
+        device=device,
     )
+    if device != "cpu":
+        model.to("cpu")
+    return state
 
 
 def run_finetune(cfg: FinetuneSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
