@@ -219,6 +219,35 @@ def test_onnx_artifact_matches_converted_torch_pose_by_pose(qat_artifact):
     )
 
 
+@pytest.mark.parametrize("activations", ["int8", "uint8"])
+def test_fake_quant_saturates_where_onnx_quantizelinear_does(activations):
+    """Where a value clips, the fake quantizer must give the code ONNX QuantizeLinear gives (int8: -128 and 127, not
+    -127): the reference is onnxruntime running one QuantizeLinear -> DequantizeLinear pair with the same scale."""
+    from onnx import TensorProto, helper
+
+    from murso_edge.qat.quantizer import activation_spec
+
+    scheme = QatScheme(weights="per_tensor", activations=activations, pow2=activations == "int8")
+    fq = activation_spec(scheme).observer_or_fake_quant_ctr()
+    fq.activation_post_process.calibrating = False
+    fq(torch.tensor([-3.0, 3.0]))  # range [-3, 3]
+    fq.disable_observer()
+    x = np.array([-1000.0, -3.05, -0.3, 0.0, 0.7, 2.99, 1000.0], np.float32)
+    got = fq(torch.from_numpy(x)).numpy()
+    dt = TensorProto.INT8 if activations == "int8" else TensorProto.UINT8
+    nodes = [
+        helper.make_node("QuantizeLinear", ["x", "s", "z"], ["q"]),
+        helper.make_node("DequantizeLinear", ["q", "s", "z"], ["y"]),
+    ]
+    inits = [helper.make_tensor("s", TensorProto.FLOAT, [], [fq.scale.item()]),
+             helper.make_tensor("z", dt, [], [int(fq.zero_point.item())])]  # fmt: skip
+    g = helper.make_graph(nodes, "qdq", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [7])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [7])], inits)  # fmt: skip
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 18)])
+    (want,) = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": x})
+    np.testing.assert_array_equal(got, want)
+
+
 def test_artifact_is_what_its_scheme_claims(qat_artifact):
     d = describe_qdq(qat_artifact["path"])
     name = qat_artifact["name"]

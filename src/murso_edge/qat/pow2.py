@@ -70,7 +70,7 @@ def activation_offsets(proto: onnx.ModelProto, batches: Iterable[np.ndarray]) ->
             groups.setdefault(n.input[1], []).append(n.input[0])
             z = inits[n.input[2]] if len(n.input) > 2 else np.zeros((), np.uint8)
             info = np.iinfo(z.dtype)
-            lo, hi = (-127, 127) if z.dtype == np.int8 else (info.min, info.max)
+            lo, hi = info.min, info.max  # where QuantizeLinear saturates
             zp[n.input[1]] = (int(z), lo, hi)
     probe = onnx.ModelProto()
     probe.CopyFrom(proto)

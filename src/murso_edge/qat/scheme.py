@@ -43,7 +43,10 @@ class QatScheme(BaseModel):
 
     @property
     def act_range(self) -> tuple[int, int]:
-        return (0, 255) if self.activations == "uint8" else (-127, 127)
+        """The codes an activation can take: the dtype's whole range, because that is where ONNX QuantizeLinear
+        (and so the artifact in onnxruntime) saturates. A fake quantizer that clamped int8 at -127 would train a
+        network that differs from the artifact wherever a value clips low (weights stay in [-127, 127])."""
+        return (0, 255) if self.activations == "uint8" else (-128, 127)
 
     @property
     def every_layer(self) -> bool:
