@@ -1,17 +1,21 @@
-# Control for the QAT table: the float model fine-tuned exactly as the qat stage fine-tunes (same images, seed,
-# batch, optimiser, schedule, distillation), without quantization. Its fp32 candidate tells what the fine-tuning
-# alone does to ESA, so the QAT rows can be read as quantization effects.
+# Control for the QAT table: the float model fine-tuned exactly as the qat stages of recipes/qat-int8-per-tensor.yaml
+# and recipes/qat-int8-pow2.yaml fine-tune (same 1600 images, seed, batch, optimiser, schedule, distillation),
+# without quantization. Its fp32 candidate tells what the fine-tuning alone does to ESA, so the QAT rows can be
+# read as quantization effects. The per-channel row distils with pos_weight 1:
 #   murso-edge quantize --recipe recipes/finetune-control.yaml
+#   murso-edge quantize --recipe recipes/finetune-control.yaml --set stages.1.distill.pos_weight=1.0 --set output=out/finetune-control-pw1
 format_version: 2
 name: finetune-control
+seed: 0
 model: {path: models/reference-8bins.pt, bins: 8}
 eval: {data: synthetic, split: test, n: 500}
 calibration: calibration/synthetic-256.yaml
 stages:
   - kind: fold_bn
   - kind: finetune
-    images: 320
+    images: 1600
     batch_size: 16
-    optim: {name: adamw, lr: 1.0e-4, schedule: cosine, grad_clip: 5.0}
+    optim: {name: adamw, lr: 1.0e-5, schedule: cosine, grad_clip: 5.0}
+    distill: {temperature: 1.0, ori_weight: 1.0, pos_weight: 10.0, pos_loss: l1, label_weight: 1.0}
 latency: {runs: 30, threads: 1}
 output: out/finetune-control

@@ -1,6 +1,7 @@
 # Every layer int8 (stem and both heads included), per-tensor symmetric weights, uint8 asymmetric activations:
-# what integer accelerators in the fabric run. The matching onnxruntime PTQ (same scheme) is a candidate of the same
-# report, so one report compares PTQ and QAT on the same images.
+# what integer accelerators in the fabric run. One report holds the matching PTQ twins (minmax, and minmax after
+# bias correction: the best of recipes/ptq-sweep-accelerators.yaml for this scheme) and the QAT candidate.
+# Float fine-tuning control with the same images and settings: recipes/finetune-control.yaml
 #   murso-edge quantize --recipe recipes/qat-int8-per-tensor.yaml
 #   python -m murso_edge.qat.check out/qat-int8-per-tensor/model_qat-per-tensor.onnx
 format_version: 2
@@ -16,18 +17,21 @@ stages:
     weights: {per_channel: false}
     activations: {dtype: uint8, symmetric: false}
     calibration: {method: minmax}
-  - kind: ptq
-    name: ptq-per-tensor-percentile
-    weights: {per_channel: false}
-    activations: {dtype: uint8, symmetric: false}
-    calibration: {method: percentile}
   - kind: qat
     name: qat-per-tensor
     scheme: {weights: per_tensor, activations: uint8}
-    images: 320                       # fine-tuning images (on-the-fly synthetic, seed 20); ~1 img/s on 2 shared cores
+    images: 1600                      # fine-tuning images (on-the-fly synthetic, seed 20); ~20 img/s on 2 cores
     batch_size: 16
-    optim: {name: adamw, lr: 1.0e-4, schedule: cosine, grad_clip: 5.0}
-    freeze_observers_after_images: 160
-    distill: {temperature: 1.0, ori_weight: 1.0, pos_weight: 1.0, pos_loss: l1, label_weight: 1.0}
+    optim: {name: adamw, lr: 1.0e-5, schedule: cosine, grad_clip: 5.0}
+    freeze_observers_after_images: 800
+    distill: {temperature: 1.0, ori_weight: 1.0, pos_weight: 10.0, pos_loss: l1, label_weight: 1.0}
+  - kind: bias_correction
+    per_channel: false
+  - kind: ptq
+    name: ptq-per-tensor-bc
+    weights: {per_channel: false}
+    activations: {dtype: uint8, symmetric: false}
+    calibration: {method: minmax}
 latency: {runs: 30, threads: 1}
+final: qat-per-tensor
 output: out/qat-int8-per-tensor

@@ -1,6 +1,10 @@
 # DPU style: every layer int8, per-tensor symmetric weights, int8 symmetric activations, and every weight and
-# activation scale a power of two (biases follow as s_in * s_w). The PTQ twin rounds onnxruntime's calibrated
-# scales up to 2^k (murso_edge.qat.pow2); the QAT candidate trains with 2^k scales from the start.
+# activation scale a power of two (biases follow as s_in * s_w). The exponent of each scale is the one with the
+# least squared quantization error (pow2_rounding: mse, Vitis AI's rule): for weights on the weights, for
+# activations on the calibration images. PTQ twins: onnxruntime's calibrated scales rounded that way, with
+# percentile calibration, with and without bias correction (the best of recipes/ptq-sweep-accelerators.yaml);
+# the QAT candidate trains with 2^k scales from the start.
+# Float fine-tuning control with the same images and settings: recipes/finetune-control.yaml
 #   murso-edge quantize --recipe recipes/qat-int8-pow2.yaml
 #   python -m murso_edge.qat.check out/qat-int8-pow2/model_qat-pow2.onnx     # all_pow2, weight_scales_scalar, float_layers
 format_version: 2
@@ -15,14 +19,26 @@ stages:
     name: ptq-pow2
     weights: {per_channel: false}
     activations: {dtype: int8, symmetric: true}
-    calibration: {method: minmax}
+    calibration: {method: percentile}
     power_of_two: true
+    pow2_rounding: mse
   - kind: qat
     name: qat-pow2
-    scheme: {weights: per_tensor, activations: int8, pow2: true, pow2_rounding: up}
-    images: 320
+    scheme: {weights: per_tensor, activations: int8, pow2: true, pow2_rounding: mse}
+    images: 1600                      # fine-tuning images (on-the-fly synthetic, seed 20); ~20 img/s on 2 cores
     batch_size: 16
-    optim: {name: adamw, lr: 1.0e-4, schedule: cosine, grad_clip: 5.0}
-    freeze_observers_after_images: 160
+    optim: {name: adamw, lr: 1.0e-5, schedule: cosine, grad_clip: 5.0}
+    freeze_observers_after_images: 800
+    distill: {temperature: 1.0, ori_weight: 1.0, pos_weight: 10.0, pos_loss: l1, label_weight: 1.0}
+  - kind: bias_correction
+    per_channel: false
+  - kind: ptq
+    name: ptq-pow2-bc
+    weights: {per_channel: false}
+    activations: {dtype: int8, symmetric: true}
+    calibration: {method: percentile}
+    power_of_two: true
+    pow2_rounding: mse
 latency: {runs: 30, threads: 1}
+final: qat-pow2
 output: out/qat-int8-pow2

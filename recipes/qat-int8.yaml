@@ -1,6 +1,7 @@
-# Control: per-channel int8 weights with the stem conv kept float, uint8 activations: today's PTQ recipe
-# (recipes/int8.yaml), trained with fake quantization. Per-channel PTQ already costs well under 1 % ESA, so this
-# row shows what QAT adds (or costs) where PTQ is already good.
+# Control row: per-channel int8 weights with the stem conv kept float, uint8 activations: today's PTQ recipe
+# (recipes/int8.yaml), trained with fake quantization. One report holds the matching PTQ twins: minmax, and
+# minmax after bias correction (the best per-channel PTQ of recipes/ptq-sweep.yaml). The float fine-tuning control
+# with the same images and settings: recipes/finetune-control.yaml --set stages.1.distill.pos_weight=1.0
 #   murso-edge quantize --recipe recipes/qat-int8.yaml
 format_version: 2
 name: qat-int8
@@ -18,9 +19,18 @@ stages:
   - kind: qat
     name: qat-per-channel
     scheme: {weights: per_channel, activations: uint8, keep_float: ["features.0.0"]}
-    images: 320
+    images: 1600                      # fine-tuning images (on-the-fly synthetic, seed 20); ~20 img/s on 2 cores
     batch_size: 16
-    optim: {name: adamw, lr: 1.0e-4, schedule: cosine, grad_clip: 5.0}
-    freeze_observers_after_images: 160
+    optim: {name: adamw, lr: 1.0e-5, schedule: cosine, grad_clip: 5.0}   # lr 1e-4 cost +2.8 % in float alone
+    freeze_observers_after_images: 800
+    distill: {pos_weight: 1.0}        # e_t is not what per-channel int8 hurts: keep the orientation's share
+  - kind: bias_correction
+    per_channel: true
+  - kind: ptq
+    name: ptq-per-channel-bc
+    weights: {per_channel: true}
+    calibration: {method: minmax}
+    keep_float: ["features.0.0"]
 latency: {runs: 30, threads: 1}
+final: qat-per-channel
 output: out/qat-int8

@@ -23,8 +23,8 @@ from murso_edge.export.artifacts import artifact_filename
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
 from murso_edge.qat.scheme import QatScheme
-from murso_edge.train.engine import ranks_weight_sha256
-from murso_edge.train.finetune import FitSettings, finetune_model
+from murso_edge.train.engine import DistillSettings, ranks_weight_sha256
+from murso_edge.train.finetune import FinetuneOptim, FitSettings, finetune_model
 
 
 class QatSettings(FitSettings, StageSettings):
@@ -33,6 +33,12 @@ class QatSettings(FitSettings, StageSettings):
 
     kind: Literal["qat"] = "qat"
     scheme: QatScheme = QatScheme()
+    # Defaults measured on the reference model (docs/qat.md): the converged model ended its training at lr 2e-5, and
+    # fine-tuning at 1e-4 cost +2.8 % ESA in float alone; at 1e-5 fine-tuning helps. Quantization noise hurts the
+    # position (e_t) more than the orientation, and the label loss is mostly orientation cross-entropy, so the
+    # distillation weights the position head's L1 by 10.
+    optim: FinetuneOptim = FinetuneOptim(lr=1e-5)
+    distill: DistillSettings | None = DistillSettings(pos_weight=10.0)
     calibration_images: int | None = Field(None, ge=1)  # None: the recipe's whole calibration set
     calibration_batch_size: int = Field(16, ge=1)
     observer_ema: float = Field(0.01, gt=0, le=1)  # moving-average constant of activation ranges while training
