@@ -1,9 +1,8 @@
-# Control for the QAT table: the float model fine-tuned exactly as the qat stages of recipes/qat-int8-per-tensor.yaml
-# and recipes/qat-int8-pow2.yaml fine-tune (same 1600 images, seed, batch, optimiser, schedule, distillation),
-# without quantization. Its fp32 candidate tells what the fine-tuning alone does to ESA, so the QAT rows can be
-# read as quantization effects. The per-channel row distils with pos_weight 1:
+# Control for the QAT table: the float model fine-tuned exactly as the qat stages of recipes/qat-int8.yaml,
+# qat-int8-per-tensor.yaml and qat-int8-pow2.yaml fine-tune (same 1600 images, seed, batch, optimiser, schedule,
+# distillation), without quantization. Its fp32 candidate tells what the fine-tuning alone does to ESA, so the QAT
+# rows can be read as quantization effects.
 #   murso-edge quantize --recipe recipes/finetune-control.yaml
-#   murso-edge quantize --recipe recipes/finetune-control.yaml --set stages.1.distill.pos_weight=1.0 --set output=out/finetune-control-pw1
 format_version: 2
 name: finetune-control
 seed: 0
