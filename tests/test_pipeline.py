@@ -215,6 +215,11 @@ def test_final_must_name_a_candidate(tmp_path):
         ({"kind": "ptq", "weigths": {}}, "weigths"),
         ({"kind": "ptq", "opset": 99}, "opset"),
         ({"kind": "ptq", "calibration": {"method": "kl"}}, "calibration.method"),
+        ({"kind": "ptq", "pow2_rounding": "mse"}, "power_of_two"),
+        ({"kind": "qat", "scheme": {"pow2_rounding": "mse"}}, "qat.scheme"),
+        ({"kind": "qat", "pow2_rounding": "mse"}, "pow2_rounding"),
+        ({"kind": "finetune", "device": "tpu"}, "device"),
+        *([({"kind": "qat", "device": "cuda"}, "stages.0.device")] if not torch.cuda.is_available() else []),
     ],
 )
 def test_bad_stage_is_one_line_naming_file_and_field(stages_run, tmp_path, stage, needle):

@@ -11,7 +11,7 @@ from typing import Literal
 
 import onnx
 import torch
-from pydantic import Field
+from pydantic import Field, model_validator
 from tqdm import tqdm
 
 from murso_edge.compress.bias_correction import correct_bias
@@ -60,6 +60,12 @@ class PtqSettings(StageSettings):
     float_head_outputs: bool = True  # int8 head Gemms with float outputs (no 8-bit step on the pose)
     keep_float: list[str] = []  # module paths or glob patterns (e.g. "ori.*", "features.0.0")
     opset: int = Field(17, ge=13, le=21)
+
+    @model_validator(mode="after")
+    def _rounding_needs_pow2(self) -> PtqSettings:
+        if self.pow2_rounding != "up" and not self.power_of_two:
+            raise ValueError("pow2_rounding is set but power_of_two is not: set power_of_two: true")
+        return self
 
 
 def run_fold_bn(cfg: FoldBnSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:

@@ -64,6 +64,10 @@ def run_recipe(recipe: Recipe, recipe_path: Path | str | None = None) -> dict[st
     Under ``torchrun --nproc_per_node N`` rank 0 does all of that; the other ranks (which return None) follow the
     stages only to take part in the training ones (``finetune``, ``qat``) with DistributedDataParallel, each
     rendering its own shard of every global batch."""
+    for i, s in enumerate(recipe.stages):  # fail before hours of work, not at the stage
+        if getattr(s, "device", "cpu") == "cuda" and not torch.cuda.is_available():
+            where = f"{recipe_path}: " if recipe_path else ""
+            raise UserError(f"{where}field 'stages.{i}.device': cuda was asked for but torch sees no CUDA device")
     gpu = torch.cuda.is_available() and any(getattr(s, "device", "cpu") != "cpu" for s in recipe.stages)
     rank, size = join_process_group(cuda=gpu)
     torch.manual_seed(recipe.seed)

@@ -35,6 +35,8 @@ class QatScheme(BaseModel):
     def _check(self) -> QatScheme:
         if self.pow2 and self.weights != "per_tensor":
             raise ValueError("pow2 scales need per_tensor weights (one shift per layer)")
+        if self.pow2_rounding != "up" and not self.pow2:
+            raise ValueError("pow2_rounding is set but pow2 is not: set pow2: true")
         return self
 
     @property
