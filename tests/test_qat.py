@@ -404,6 +404,13 @@ def test_qat_stage_writes_a_candidate_with_torch_parity(tiny_checkpoint, tmp_pat
     assert out.details["artifact"]["all_pow2"] and out.details["artifact"]["float_layers"] == []
     onnx_esa = ev_onnx(cand.path, "")["esa"]
     assert abs(onnx_esa - cand.torch_metrics["esa"]) <= 0.005 * cand.torch_metrics["esa"]
+    # keep_best: scored before fine-tuning (0 images) and at the end; the artifact is the best state on validation
+    kb = out.details["keep_best"]
+    scores = dict(kb["val_esa"])
+    assert set(scores) == {0, 16} and kb["kept_images"] == min(scores, key=scores.get)
+    val = open_dataset("synthetic", "val", meta, kb["val_images"])
+    val_onnx = evaluate_predictor(OrtPosePredictor(cand.path), val, meta.preprocessing, 8)[0]["esa"]
+    assert abs(val_onnx - scores[kb["kept_images"]]) <= 0.005 * scores[kb["kept_images"]]
 
 
 def test_qat_settings_refuse_batchnorm_freezing_and_recipes_parse():

@@ -1,6 +1,7 @@
 """Training: a resumed run gives the same weights as an uninterrupted one; the schedule is a pure function."""
 
 import numpy as np
+import pytest
 import torch
 
 from murso_edge.model.checkpoint import load_checkpoint
@@ -155,3 +156,28 @@ def test_torchrun_two_processes_gloo_end_with_identical_weights(tmp_path):
 
     shards = [rank_shard(0, 4, 4, r, 2) for r in (0, 1)]
     assert sorted(shards[0] + shards[1]) == list(range(32)) and not set(shards[0]) & set(shards[1])
+
+
+def test_finetune_keep_best_returns_the_best_state_on_validation(tiny_checkpoint, tmp_path):
+    """With keep_best, the stage's model is the state with the lowest validation ESA among those it scored (the
+    starting model included); its validation ESA, measured again here, is that minimum."""
+    from murso_edge.data.sources import open_dataset
+    from murso_edge.evaluate import evaluate_predictor, torch_predictor
+    from murso_edge.pipeline.base import StageContext
+    from murso_edge.train.finetune import FinetuneSettings, run_finetune
+
+    model, meta = load_checkpoint(tiny_checkpoint)
+    ev = open_dataset("synthetic", "test", meta, 8)
+    ctx = StageContext(meta=meta, seed=0, stage_dir=tmp_path, baseline=model, eval_data=ev, eval_batch_size=8,
+                       calibration_data=None, evaluate_torch=None, evaluate_onnx=None)  # fmt: skip
+    cfg = FinetuneSettings.model_validate(
+        {"images": 24, "batch_size": 4, "optim": {"lr": 3e-3}, "keep_best": {"every_images": 8, "val_images": 16}}
+    )
+    out = run_finetune(cfg, model, ctx)
+    kb = out.details["keep_best"]
+    scores = dict(kb["val_esa"])
+    assert set(scores) == {0, 8, 16, 24} and kb["kept_images"] == min(scores, key=scores.get)
+    val = open_dataset("synthetic", "val", meta, 16)
+    again = evaluate_predictor(torch_predictor(out.model), val, meta.preprocessing, 8)[0]["esa"]
+    assert again == pytest.approx(scores[kb["kept_images"]], rel=1e-6)
+    assert out.model is not model

@@ -24,6 +24,7 @@ onnxruntime ESA gap of 1-3 %. Training against the int32 bias removes that gap.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import warnings
 from collections.abc import Iterable
@@ -33,6 +34,7 @@ import torch
 from torch import nn
 from torchao.quantization.pt2e import (
     DerivedObserverOrFakeQuantize,
+    FakeQuantizeBase,
     disable_fake_quant,
     disable_observer,
     enable_fake_quant,
@@ -203,12 +205,31 @@ class FakeQuantPose(nn.Module):
         return decode_orientation(ori, self.bins), decode_position(pos, self.config.position_encoding)
 
 
+def copy_graph(prepared: torch.fx.GraphModule) -> torch.fx.GraphModule:
+    """A deep copy of a prepared graph: weights, observers' ranges and their Python state (mse offsets, the
+    weights an mse observer last saw) together, so a snapshot converts exactly as the original would have."""
+    with warnings.catch_warnings():
+        # deep-copying an exported graph trips torch's own deprecated pytree check (LeafSpec), not ours
+        warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
+        return copy.deepcopy(prepared)
+
+
+@contextlib.contextmanager
+def observers_paused(model: nn.Module):
+    """Fake quantization stays on, observers stop, for scoring images that must not move the ranges; each
+    quantizer's own on/off state comes back afterwards."""
+    fqs = [m for m in model.modules() if isinstance(m, FakeQuantizeBase)]
+    saved = [m.observer_enabled.clone() for m in fqs]
+    model.apply(disable_observer)
+    try:
+        yield
+    finally:
+        for m, s in zip(fqs, saved, strict=True):
+            m.observer_enabled.copy_(s)
+
+
 def convert(prepared: torch.fx.GraphModule) -> torch.fx.GraphModule:
     """``convert_pt2e`` on a copy (the prepared model stays usable): fake quantizers -> quantize/dequantize ops
     with their learned scales, weights stored as int8 constants."""
     freeze_observers(prepared)
-    with warnings.catch_warnings():
-        # deep-copying an exported graph trips torch's own deprecated pytree check (LeafSpec), not ours
-        warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
-        copied = copy.deepcopy(prepared)
-    return convert_pt2e(copied, fold_quantize=True)
+    return convert_pt2e(copy_graph(prepared), fold_quantize=True)

@@ -25,6 +25,7 @@ from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, Stag
 from murso_edge.qat.scheme import QatScheme
 from murso_edge.train.engine import DistillSettings, ranks_weight_sha256
 from murso_edge.train.finetune import FinetuneOptim, FitSettings, finetune_model
+from murso_edge.train.keep_best import BestKeeper, KeepBest
 
 
 class QatSettings(FitSettings, StageSettings):
@@ -44,6 +45,7 @@ class QatSettings(FitSettings, StageSettings):
     observer_ema: float = Field(0.01, gt=0, le=1)  # moving-average constant of activation ranges while training
     # None: observers follow the training until its end; N: frozen from N images on (then weights adapt to them)
     freeze_observers_after_images: int | None = Field(None, ge=0)
+    keep_best: KeepBest | None = KeepBest()  # best state on validation images; None: the state at the end
 
     @model_validator(mode="after")
     def _check(self) -> QatSettings:
@@ -73,8 +75,10 @@ def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tupl
         FakeQuantPose,
         FreezeObservers,
         calibrate,
+        copy_graph,
         freeze_observers,
         no_mode_switch,
+        observers_paused,
         prepare_qat_model,
     )
 
@@ -89,13 +93,22 @@ def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tupl
     if cfg.freeze_observers_after_images is not None:
         callbacks.append(FreezeObservers(cfg.freeze_observers_after_images))
     state = None
+    keeper = None
+    if cfg.keep_best and ctx.writes and cfg.images:
+        keeper = BestKeeper(cfg.keep_best, ctx, lambda m: FakeQuantPose(m, model.config), copy_graph, observers_paused)
+    hooks = keeper.hooks(prepared) if keeper is not None else None
     if cfg.images > 0:
         state = finetune_model(
-            cfg, prepared, ctx, model.config, callbacks=callbacks, train_mode=no_mode_switch, progress="qat"
-        )
+            cfg, prepared, ctx, model.config, callbacks=callbacks, train_mode=no_mode_switch, progress="qat",
+            hooks=hooks,
+        )  # fmt: skip
+    distributed = ranks_weight_sha256(prepared)  # every rank's trained weights, before rank 0 picks a state
+    if keeper is not None:
+        prepared = keeper.best
     freeze_observers(prepared)
     details = {
-        "distributed": ranks_weight_sha256(prepared),
+        "distributed": distributed,
+        "keep_best": keeper.record() if keeper is not None else None,
         "scheme": cfg.scheme.describe(),
         "batchnorm": "folded before export",
         "quantized_layers": len(quantizer.quantized),

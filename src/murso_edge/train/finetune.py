@@ -29,6 +29,7 @@ from murso_edge.train.engine import (
     make_optimizer,
     ranks_weight_sha256,
 )
+from murso_edge.train.keep_best import BestKeeper, KeepBest
 
 RESERVED_SEEDS = tuple(sorted(set(SPLIT_SEEDS.values())))  # reference training stream, val, calib, test
 
@@ -84,6 +85,8 @@ def resolve_device(name: str) -> str:
 
 class FinetuneSettings(FitSettings, StageSettings):
     kind: Literal["finetune"] = "finetune"
+    # best state on validation images (train/keep_best.py); None (the default, as before): the state at the end
+    keep_best: KeepBest | None = None
 
 
 def schedule_fn(settings: FitSettings):
@@ -125,6 +128,7 @@ def finetune_model(
     callbacks=(),
     train_mode=None,
     progress: str = "finetune",
+    hooks=None,
 ) -> FitState:
     """Run the engine on ``model`` in place with the stage's data, schedule and distillation settings."""
     from murso_edge.train.loop import worker_init
@@ -163,6 +167,7 @@ def finetune_model(
         progress=progress,
         worker_init=worker_init,
         device=device,
+        hooks=hooks,
     )
     if device != "cpu":
         model.to("cpu")
@@ -171,10 +176,15 @@ def finetune_model(
 
 def run_finetune(cfg: FinetuneSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
     student = copy.deepcopy(model)
-    state = finetune_model(cfg, student, ctx, student.config)
-    student.eval()
+    keeper = BestKeeper(cfg.keep_best, ctx) if cfg.keep_best and ctx.writes else None
+    hooks = keeper.hooks(student) if keeper is not None else None
+    state = finetune_model(cfg, student, ctx, student.config, hooks=hooks)
     details = {"images": state.images_seen, "wall_s": round(state.wall_s, 1), "distill": cfg.distill is not None}
     dist = ranks_weight_sha256(student)
     if dist is not None:
         details["distributed"] = dist
+    if keeper is not None:
+        student = keeper.best
+        details["keep_best"] = keeper.record()
+    student.eval()
     return StageOutcome(model=student, details=details)
