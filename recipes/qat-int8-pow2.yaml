@@ -29,7 +29,6 @@ stages:
     batch_size: 16
     optim: {name: adamw, lr: 1.0e-5, schedule: cosine, grad_clip: 5.0}
     freeze_observers_after_images: 800
-    keep_best: {every_images: 400, val_images: 300}   # best state on the synthetic val split (seed 1)
     distill: {temperature: 1.0, ori_weight: 1.0, pos_weight: 10.0, pos_loss: l1, label_weight: 1.0}
   - kind: bias_correction
     per_channel: false

@@ -392,6 +392,7 @@ def test_qat_stage_writes_a_candidate_with_torch_parity(tiny_checkpoint, tmp_pat
             "images": 16,
             "batch_size": 8,
             "freeze_observers_after_images": 8,
+            "keep_best": {"every_images": 400, "val_images": 24},
         }
     )
     before = {k: v.clone() for k, v in model.state_dict().items()}
@@ -407,7 +408,7 @@ def test_qat_stage_writes_a_candidate_with_torch_parity(tiny_checkpoint, tmp_pat
     # keep_best: scored before fine-tuning (0 images) and at the end; the artifact is the best state on validation
     kb = out.details["keep_best"]
     scores = dict(kb["val_esa"])
-    assert set(scores) == {0, 16} and kb["kept_images"] == min(scores, key=scores.get)
+    assert set(scores) == {0, 16} and scores[kb["kept_images"]] == min(scores.values())
     val = open_dataset("synthetic", "val", meta, kb["val_images"])
     val_onnx = evaluate_predictor(OrtPosePredictor(cand.path), val, meta.preprocessing, 8)[0]["esa"]
     assert abs(val_onnx - scores[kb["kept_images"]]) <= 0.005 * scores[kb["kept_images"]]

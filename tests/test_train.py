@@ -176,7 +176,7 @@ def test_finetune_keep_best_returns_the_best_state_on_validation(tiny_checkpoint
     out = run_finetune(cfg, model, ctx)
     kb = out.details["keep_best"]
     scores = dict(kb["val_esa"])
-    assert set(scores) == {0, 8, 16, 24} and kb["kept_images"] == min(scores, key=scores.get)
+    assert set(scores) == {0, 8, 16, 24} and scores[kb["kept_images"]] == min(scores.values())
     val = open_dataset("synthetic", "val", meta, 16)
     again = evaluate_predictor(torch_predictor(out.model), val, meta.preprocessing, 8)[0]["esa"]
     assert again == pytest.approx(scores[kb["kept_images"]], rel=1e-6)

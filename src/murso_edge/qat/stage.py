@@ -45,7 +45,9 @@ class QatSettings(FitSettings, StageSettings):
     observer_ema: float = Field(0.01, gt=0, le=1)  # moving-average constant of activation ranges while training
     # None: observers follow the training until its end; N: frozen from N images on (then weights adapt to them)
     freeze_observers_after_images: int | None = Field(None, ge=0)
-    keep_best: KeepBest | None = KeepBest()  # best state on validation images; None: the state at the end
+    # best state on validation images (train/keep_best.py); None (default): the state at the end. Off by default:
+    # with 300 validation images the choice disagreed with the 500 test images by up to 3 % ESA (docs/qat.md)
+    keep_best: KeepBest | None = None
 
     @model_validator(mode="after")
     def _check(self) -> QatSettings:

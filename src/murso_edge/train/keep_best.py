@@ -1,9 +1,11 @@
 """Keep the best state of a fine-tuning run on held-out validation images (``finetune`` and ``qat`` stages).
 
-A fine-tuning run of a few thousand images moves ESA by about +/-1 % from one set of fine-tuning images to the
+A fine-tuning run of a few thousand images moves ESA by about +/-1.5 % from one set of fine-tuning images to the
 next (docs/qat.md), of the order of what it gains. Scoring the model on the synthetic ``val`` split (seed 1: never
 a training, calibration or test image) before fine-tuning and every ``every_images``, and keeping the best state,
-means a run never ends worse, on validation, than where it started; the test images stay untouched by the choice.
+means a run never ends worse, on validation, than where it started; the test images play no part in the choice.
+Off by default in both stages: on this model 300 validation images ranked states differently from 500 test images
+by up to 3 % ESA, so the choice needs a validation set large enough for the differences it is asked to resolve.
 """
 
 from __future__ import annotations
