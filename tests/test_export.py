@@ -75,6 +75,13 @@ def test_in_graph_decoding_of_two_bins_average():
     assert abs(abs(float(q[0] @ ref)) - 1.0) < 1e-5
 
 
+def _synth_test_images(out, checkpoint) -> None:
+    """The quantize report's evaluation images (synthetic test split, seed 3, 12 of them), written losslessly."""
+    args = ["synth", "--out", str(out), "--n", "12", "--seed", "3", "--size", "64x40"]
+    r = runner.invoke(app, [*args, "--scene-from", str(checkpoint), "--ext", "png", "--split", "test"])
+    assert r.exit_code == 0, r.output
+
+
 @pytest.fixture(scope="module")
 def bundle(tmp_path_factory, tiny_checkpoint, tiny_int8):
     d = tmp_path_factory.mktemp("bundle")
@@ -83,27 +90,7 @@ def bundle(tmp_path_factory, tiny_checkpoint, tiny_int8):
     r = runner.invoke(app, ["export", "--recipe", str(rec), "--out", str(d / "bundle"), "--target", "zu3eg"])
     assert r.exit_code == 0, r.output
     # the quantize report's evaluation images (synthetic test split, seed 3), written losslessly to disk
-    r = runner.invoke(
-        app,
-        [
-            "synth",
-            "--out",
-            str(d / "test"),
-            "--n",
-            "12",
-            "--seed",
-            "3",
-            "--size",
-            "64x40",
-            "--scene-from",
-            str(tiny_checkpoint),
-            "--ext",
-            "png",
-            "--split",
-            "test",
-        ],
-    )
-    assert r.exit_code == 0, r.output
+    _synth_test_images(d / "test", tiny_checkpoint)
     return d
 
 
@@ -317,27 +304,7 @@ def test_hand_pruned_head_round_trip_torch_onnx_bundle(tiny_checkpoint, tmp_path
     assert r.exit_code == 0, r.output
     dec = json.loads((tmp_path / "b" / "decoding.json").read_text())
     assert dec["bin_grid_indices"] == keep.tolist() and len(dec["bin_quaternions"]) == keep.size
-    r = runner.invoke(
-        app,
-        [
-            "synth",
-            "--out",
-            str(tmp_path / "imgs"),
-            "--n",
-            "12",
-            "--seed",
-            "3",
-            "--size",
-            "64x40",
-            "--scene-from",
-            str(tiny_checkpoint),
-            "--ext",
-            "png",
-            "--split",
-            "test",
-        ],
-    )
-    assert r.exit_code == 0, r.output
+    _synth_test_images(tmp_path / "imgs", tiny_checkpoint)
     p = _run_board(tmp_path / "b", tmp_path / "imgs" / "images" / "test", tmp_path / "sub.csv")
     assert p.returncode == 0, p.stderr
     r = runner.invoke(
