@@ -109,3 +109,46 @@ def test_keep_float_patterns_resolve(tiny_checkpoint):
     assert module_path("/features/features.1/conv/conv.0/conv.0.0/Conv") == "features.1.conv.0.0"
     with pytest.raises(UserError, match="matches no"):
         resolve_keep_float(proto, ["nothing.here"])
+
+
+def _dead_channel_pair() -> nn.Sequential:
+    """Depthwise conv -> BN where channel 1's BN saw a constant zero input in training (variance 0)."""
+    conv = nn.Conv2d(3, 3, 3, padding=1, groups=3, bias=False)
+    bn = nn.BatchNorm2d(3)
+    with torch.no_grad():
+        conv.weight.copy_(torch.tensor([0.5, 0.7, -0.3]).reshape(3, 1, 1, 1).expand(3, 1, 3, 3))
+        bn.running_mean.copy_(torch.tensor([0.2, 0.0, -0.1]))
+        bn.running_var.copy_(torch.tensor([0.04, 0.0, 0.09]))
+        bn.weight.copy_(torch.tensor([1.0, 0.8, 1.5]))
+        bn.bias.copy_(torch.tensor([0.1, 0.25, -0.2]))
+    return nn.Sequential(nn.Sequential(conv, bn)).eval()
+
+
+def test_dead_channel_zeroing_keeps_the_training_output_and_frees_the_weight_range():
+    from murso_edge.compress.fold import zero_dead_channels
+
+    model = _dead_channel_pair()
+    folded_plain = fold_batchnorm(model)
+    # by hand: the dead channel's folded weight is 0.7 * 0.8 / sqrt(0 + 1e-5) = 177.1, the live ones 2.5 and 2.25
+    assert folded_plain[0][0].weight.abs().max().item() == pytest.approx(0.7 * 0.8 / 1e-5**0.5, rel=1e-5)
+    cleaned, dead = zero_dead_channels(model)
+    assert dead == {"0.0": [1]}
+    folded = fold_batchnorm(cleaned)
+    w = folded[0][0].weight
+    assert torch.all(w[1] == 0)
+    assert w.abs().max().item() == pytest.approx(0.5 / (0.04 + 1e-5) ** 0.5, rel=1e-5)  # live channel 0
+    # on inputs whose channel 1 is zero (what the BatchNorm saw in training) both models give the same output,
+    # and channel 1 is beta = 0.25 everywhere
+    x = torch.randn(4, 3, 8, 8)
+    x[:, 1] = 0
+    with torch.no_grad():
+        ref, out = model(x), folded(x)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    assert torch.all(out[:, 1] == 0.25)
+
+
+def test_dead_channel_zeroing_needs_batchnorm_statistics():
+    from murso_edge.compress.fold import zero_dead_channels
+
+    with pytest.raises(ValueError, match="before BatchNorm folding"):
+        zero_dead_channels(fold_batchnorm(_dead_channel_pair()))

@@ -26,8 +26,13 @@ def _format_validation(path: Path | str, err: ValidationError) -> str:
     elif kind == "missing":
         what = "required field missing"
     else:
-        what = f"{first['msg']} (got {first.get('input')!r})"
+        msg = first["msg"].removeprefix("Value error, ")
+        got = first.get("input")
+        # a section's own check names its fields itself; echoing the whole section back would bury the message
+        what = msg if isinstance(got, dict | list) else f"{msg} (got {got!r})"
     more = f" (+{len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
+    if not first["loc"]:
+        return f"{path}: {what}{more}"
     return f"{path}: field '{loc}': {what}{more}"
 
 

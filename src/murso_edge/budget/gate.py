@@ -181,8 +181,11 @@ def verify_measurement(report_path: Path, rep: dict[str, Any], cand: dict[str, A
     ev, model = recipe.get("eval", {}), recipe.get("model", {})
     if not isinstance(ev, dict) or not isinstance(model, dict) or "path" not in model:
         raise UserError(f"{report_path}: --verify: the report's recipe does not name its model and evaluation data")
+    for key in ("n", "seed"):
+        if ev.get(key) is not None and (not isinstance(ev[key], int) or isinstance(ev[key], bool) or ev[key] < 0):
+            raise UserError(f"{report_path}: field 'recipe.eval.{key}': expected a non-negative integer")
     pred = OrtPosePredictor(art)
-    data = open_dataset(ev.get("data", "synthetic"), ev.get("split", "test"), pred.meta, ev.get("n"))
+    data = open_dataset(ev.get("data", "synthetic"), ev.get("split", "test"), pred.meta, ev.get("n"), ev.get("seed"))
     pre, bs = pred.meta.preprocessing, int(ev.get("batch_size", 32))
     got, _ = evaluate_predictor(pred, data, pre, bs, progress="verify candidate")
     base_model, base_meta = load_checkpoint(model["path"])

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import model_validator, BaseModel, ConfigDict, Field
 
 REFERENCE_MODEL = "models/reference-8bins.pt"
 
@@ -27,6 +27,14 @@ class EvalData(_Strict):
     split: str = "test"
     n: int | None = Field(500, ge=1)  # synthetic: images; SPEED: first n (None = all)
     batch_size: int = Field(32, ge=1)
+    # synthetic only: render this seed instead of the split's own (test 3), for figures on images nobody chose
+    seed: int | None = Field(None, ge=0)
+
+    @model_validator(mode="after")
+    def _seed_is_synthetic(self) -> EvalData:
+        if self.seed is not None and self.data != "synthetic":
+            raise ValueError("seed: only synthetic evaluation data is rendered from a seed")
+        return self
 
 
 class CalibrationSettings(_Strict):

@@ -17,7 +17,7 @@ from tqdm import tqdm
 from murso_edge.compress.bias_correction import correct_bias
 from murso_edge.compress.calibration import PoseCalibrationReader
 from murso_edge.compress.equalize import equalize, range_spread
-from murso_edge.compress.fold import fold_batchnorm
+from murso_edge.compress.fold import DEAD_VARIANCE, fold_batchnorm, zero_dead_channels
 from murso_edge.compress.ptq import quantize_int8
 from murso_edge.compress.recipe import ActivationSettings, CalibrationSettings, WeightSettings
 from murso_edge.export.artifacts import artifact_filename
@@ -27,9 +27,14 @@ from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, Stag
 
 
 class FoldBnSettings(StageSettings):
-    """Fold every Conv -> BatchNorm pair (exact in eval mode): the first step of every int8 path."""
+    """Fold every Conv -> BatchNorm pair (exact in eval mode): the first step of every int8 path.
+
+    ``zero_dead_channels``: first zero the weights of channels whose BatchNorm variance is ~0 (constant in
+    training; compress/fold.py), which otherwise set per-tensor weight scales 10-70x too coarse."""
 
     kind: Literal["fold_bn"] = "fold_bn"
+    zero_dead_channels: bool = False
+    dead_variance: float = Field(DEAD_VARIANCE, gt=0, le=1)  # dead: running variance < dead_variance * eps
 
 
 class EqualizeSettings(StageSettings):
@@ -69,8 +74,18 @@ class PtqSettings(StageSettings):
 
 
 def run_fold_bn(cfg: FoldBnSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
+    details: dict = {}
+    if cfg.zero_dead_channels:
+        from murso_edge.errors import UserError
+
+        try:
+            model, dead = zero_dead_channels(model, cfg.dead_variance)
+        except ValueError as exc:
+            raise UserError(f"field 'zero_dead_channels': {exc}") from None
+        details["dead_channels"] = {"count": sum(len(v) for v in dead.values()), "layers": dead}
     folded = fold_batchnorm(model)
-    return StageOutcome(model=folded, details={"depthwise_range_spread": range_spread(folded)})
+    details["depthwise_range_spread"] = range_spread(folded)
+    return StageOutcome(model=folded, details=details)
 
 
 def run_equalize(cfg: EqualizeSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:

@@ -64,6 +64,22 @@ class Recipe(BaseModel):
         return self
 
     @model_validator(mode="after")
+    def _eval_images_are_held_out(self) -> Recipe:
+        seed = self.eval.seed
+        if seed is None:
+            return self
+        from murso_edge.data.synthetic import SPLIT_SEEDS
+
+        taken = {SPLIT_SEEDS["train"]: "the reference training stream", SPLIT_SEEDS["calib"]: "calibration"}
+        for i, s in enumerate(self.stages):
+            data = getattr(s, "data", None)
+            if data is not None and hasattr(data, "train_seed"):
+                taken.setdefault(data.train_seed, f"stage {i}'s fine-tuning images")
+        if seed in taken:
+            raise ValueError(f"eval.seed {seed} renders {taken[seed]}: evaluation images must be held out")
+        return self
+
+    @model_validator(mode="after")
     def _saved_model_must_load(self) -> Recipe:
         if self.save_model and any(s.kind in ("fold_bn", "equalize") for s in self.stages):
             raise ValueError(

@@ -74,7 +74,7 @@ def run_recipe(recipe: Recipe, recipe_path: Path | str | None = None) -> dict[st
     np.random.seed(recipe.seed)
     cal_set = load_calibration(recipe.calibration) if recipe.calibration else None
     model, meta = load_checkpoint(recipe.model.path, recipe.model.bins)
-    eval_data = open_dataset(recipe.eval.data, recipe.eval.split, meta, recipe.eval.n)
+    eval_data = open_dataset(recipe.eval.data, recipe.eval.split, meta, recipe.eval.n, recipe.eval.seed)
     cal_data = cal_set.dataset(meta) if cal_set is not None else None
     if rank != 0:
         _follow(recipe, model, meta, eval_data, cal_data, rank, size)
@@ -227,7 +227,8 @@ def _assemble(recipe, meta, model, eval_data, cal_data, baseline, stages, cands,
             "position_encoding": meta.model.position_encoding,
         },
         "data": {
-            "eval": f"{recipe.eval.data}:{recipe.eval.split}",
+            "eval": f"{recipe.eval.data}:{recipe.eval.split}"
+            + (f" (seed {recipe.eval.seed})" if recipe.eval.seed is not None else ""),
             "eval_n": recipe.eval.n,
             "n_images": baseline["n_images"],
             "calibration": recipe.calibration,
