@@ -61,7 +61,7 @@ def _relu_only(m):
 
 def test_equalize_preserves_function_with_relu_and_evens_ranges():
     f = fold_batchnorm(_trained_like(1))
-    e = equalize(f)
+    e = equalize(f, relu6="to_relu")
     x = torch.randn(2, 3, 40, 64)
     ref = _relu_only(f)  # CLE's only functional change is ReLU6 -> ReLU inside equalised chains
     for a, b in zip(ref(x), e(x)):
@@ -152,3 +152,68 @@ def test_dead_channel_zeroing_needs_batchnorm_statistics():
 
     with pytest.raises(ValueError, match="before BatchNorm folding"):
         zero_dead_channels(fold_batchnorm(_dead_channel_pair()))
+
+
+def _relu6_saturation(model: nn.Module, x: torch.Tensor) -> float:
+    """Fraction of ReLU6 outputs at the clip on ``x``: the test below is only meaningful if the clip binds."""
+    hits, total = [], []
+
+    def hook(_m, _i, out):
+        hits.append(float((out >= 6.0).sum()))
+        total.append(out.numel())
+
+    hs = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, nn.ReLU6)]
+    with torch.no_grad():
+        model(x)
+    for h in hs:
+        h.remove()
+    return sum(hits) / sum(total)
+
+
+def test_equalize_keeping_relu6_preserves_the_function_on_its_calibration_images():
+    f = fold_batchnorm(_trained_like(2))
+    torch.manual_seed(0)
+    x = torch.randn(4, 3, 40, 64) * 3
+    assert _relu6_saturation(f, x) > 1e-4  # the clip binds somewhere, so an unbounded CLE would change outputs
+    e = equalize(f, relu6="keep", batches=[x[:2], x[2:]])
+    assert not any(isinstance(m, nn.ReLU) for m in e.modules())  # ReLU6 stays ReLU6
+    with torch.no_grad():
+        for a, b in zip(f(x), e(x)):
+            torch.testing.assert_close(b, a, atol=1e-4, rtol=1e-4)
+        unbounded = equalize(f, relu6="to_relu")
+        for m in unbounded.modules():  # the same free scales with ReLU6 put back: outputs move
+            for name, child in m.named_children():
+                if isinstance(child, nn.ReLU):
+                    m._modules[name] = nn.ReLU6()
+        assert max(float((a - b).abs().max()) for a, b in zip(f(x), unbounded(x))) > 1e-2
+
+    def spread(m: nn.Module) -> float:  # median over convs of largest / median channel range: per-tensor's enemy
+        r = [c.weight.abs().flatten(1).amax(1) for c in m.modules() if isinstance(c, nn.Conv2d)]
+        return float(torch.stack([v.max() / v.median() for v in r]).median())
+
+    assert spread(e) < 0.9 * spread(f)
+
+
+def test_equalize_scale_bounds_by_hand():
+    """One pair conv1 (2 channels) -> ReLU6 -> conv2: channel 0 reaches the clip (peak 8) and keeps s = 1;
+    channel 1 (weight range 4 vs 0.25 in conv2, peak 3) would take s = sqrt(4 / 0.25) = 4 and is allowed to."""
+    from murso_edge.compress.equalize import _apply, _pair_scales
+
+    c1 = nn.Conv2d(1, 2, 1, bias=True)
+    c2 = nn.Conv2d(2, 1, 1, bias=False)
+    with torch.no_grad():
+        c1.weight.copy_(torch.tensor([9.0, 4.0]).reshape(2, 1, 1, 1))
+        c1.bias.copy_(torch.tensor([0.0, -1.0]))
+        c2.weight.copy_(torch.tensor([1.0, 0.25]).reshape(1, 2, 1, 1))
+    s = _pair_scales(c1, c2, torch.tensor([8.0, 3.0]))
+    assert s.tolist() == pytest.approx([1.0, 4.0])
+    # a channel with a small conv2 weight but a low peak may not be scaled *up* past the clip: sqrt(1/16) = 0.25,
+    # bounded below by peak / 6 = 0.5
+    c1.weight.data[1] = 1.0
+    c2.weight.data[0, 1] = 16.0
+    s = _pair_scales(c1, c2, torch.tensor([8.0, 3.0]))
+    assert s.tolist() == pytest.approx([1.0, 0.5])
+    _apply(c1, c2, s)
+    assert c1.weight.flatten().tolist() == pytest.approx([9.0, 2.0]) and c2.weight.flatten().tolist() == pytest.approx(
+        [1.0, 8.0]
+    )

@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from murso_edge.compress.bias_correction import correct_bias
 from murso_edge.compress.calibration import PoseCalibrationReader
-from murso_edge.compress.equalize import equalize, range_spread
+from murso_edge.compress.equalize import equalize, per_tensor_step_ratio, range_spread
 from murso_edge.compress.fold import DEAD_VARIANCE, fold_batchnorm, zero_dead_channels
 from murso_edge.compress.ptq import quantize_int8
 from murso_edge.compress.recipe import ActivationSettings, CalibrationSettings, WeightSettings
@@ -38,10 +38,15 @@ class FoldBnSettings(StageSettings):
 
 
 class EqualizeSettings(StageSettings):
-    """Cross-layer equalisation (Nagel et al. 2019) over depthwise-separable pairs; turns ReLU6 into ReLU."""
+    """Cross-layer equalisation (Nagel et al. 2019) over depthwise-separable chains (compress/equalize.py).
+
+    ``relu6: keep`` bounds the scales so that ReLU6 clips every calibration image's values as before (needs the
+    recipe's calibration images); ``to_relu`` is the DFQ paper's ReLU6 -> ReLU swap (v1 ``quantize.equalize``)."""
 
     kind: Literal["equalize"] = "equalize"
     iterations: int = Field(20, ge=1)
+    relu6: Literal["keep", "to_relu"] = "keep"
+    batch_size: int = Field(16, ge=1)
 
 
 class BiasCorrectionSettings(StageSettings):
@@ -89,8 +94,17 @@ def run_fold_bn(cfg: FoldBnSettings, model: MobileURSONet, ctx: StageContext) ->
 
 
 def run_equalize(cfg: EqualizeSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
-    out = equalize(model, cfg.iterations)
-    return StageOutcome(model=out, details={"depthwise_range_spread": range_spread(out), "iterations": cfg.iterations})
+    batches = None
+    if cfg.relu6 == "keep":
+        batches = (torch.from_numpy(x) for x in ctx.calibration_arrays(cfg.batch_size, "equalize"))
+    out = equalize(model, cfg.iterations, relu6=cfg.relu6, batches=batches)
+    details = {
+        "depthwise_range_spread": range_spread(out),
+        "iterations": cfg.iterations,
+        "relu6": cfg.relu6,
+        "median_weight_step_ratio": per_tensor_step_ratio(model, out),
+    }
+    return StageOutcome(model=out, details=details)
 
 
 def run_bias_correction(cfg: BiasCorrectionSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:

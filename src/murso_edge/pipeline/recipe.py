@@ -94,7 +94,7 @@ def v1_to_stages(quantize: dict[str, Any]) -> list[dict[str, Any]]:
     q = QuantizeSettings.model_validate(quantize)
     stages: list[dict[str, Any]] = [{"kind": "fold_bn"}]
     if q.equalize.enabled:
-        stages.append({"kind": "equalize", "iterations": q.equalize.iterations})
+        stages.append({"kind": "equalize", "iterations": q.equalize.iterations, "relu6": "to_relu"})
     if q.bias_correction:
         stages.append(
             {"kind": "bias_correction", "per_channel": q.weights.per_channel, "batch_size": q.calibration.batch_size}
