@@ -7,10 +7,12 @@ format_version: 2
 name: finetune-control
 seed: 0
 model: {path: models/reference-8bins.pt, bins: 8}
-eval: {data: synthetic, split: test, n: 500}
+eval: {data: synthetic, split: test, n: 2000}
 calibration: calibration/synthetic-256.yaml
 stages:
   - kind: fold_bn
+    zero_dead_channels: true        # BatchNorm variance ~0: constant in training (docs/quantization.md)
+  - kind: equalize                  # cross-layer equalisation, ReLU6 kept exact on the calibration images
   - kind: finetune
     images: 1600
     batch_size: 16

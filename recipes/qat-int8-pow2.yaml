@@ -11,15 +11,17 @@ format_version: 2
 name: qat-int8-pow2
 seed: 0
 model: {path: models/reference-8bins.pt, bins: 8}
-eval: {data: synthetic, split: test, n: 500}
+eval: {data: synthetic, split: test, n: 2000}
 calibration: calibration/synthetic-256.yaml
 stages:
   - kind: fold_bn
+    zero_dead_channels: true        # BatchNorm variance ~0: constant in training (docs/quantization.md)
+  - kind: equalize                  # cross-layer equalisation, ReLU6 kept exact on the calibration images
   - kind: ptq
     name: ptq-pow2
     weights: {per_channel: false}
     activations: {dtype: int8, symmetric: true}
-    calibration: {method: percentile}
+    calibration: {method: minmax}
     power_of_two: true
     pow2_rounding: mse
   - kind: qat
@@ -36,7 +38,7 @@ stages:
     name: ptq-pow2-bc
     weights: {per_channel: false}
     activations: {dtype: int8, symmetric: true}
-    calibration: {method: percentile}
+    calibration: {method: minmax}
     power_of_two: true
     pow2_rounding: mse
 latency: {runs: 30, threads: 1}
