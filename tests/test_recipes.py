@@ -68,3 +68,31 @@ def test_override_errors_name_the_field(tmp_path):
     v1.write_text("quantize: {calibration: {percentile: 50}}\n")
     with pytest.raises(UserError, match=r"v1.yaml: field 'quantize.calibration.percentile'"):
         load_recipe(v1)
+
+
+def test_eval_seed_must_render_held_out_images():
+    """eval.seed renders other synthetic test images; seeds that render images a stage trains or calibrates on
+    are refused in one line naming the field (and without echoing the whole recipe back)."""
+    qat = ROOT / "recipes" / "qat-int8-pow2.yaml"
+    r = load_recipe(qat, ["eval.seed=11"])
+    assert r.eval.seed == 11
+    for seed, what in ((20, "stage 3's fine-tuning images"), (2, "calibration"), (0, "the reference training")):
+        with pytest.raises(UserError, match=rf"qat-int8-pow2.yaml: eval.seed {seed} renders {what}") as err:
+            load_recipe(qat, [f"eval.seed={seed}"])
+        assert "\n" not in str(err.value) and "stages" not in str(err.value)
+    with pytest.raises(UserError, match=r"field 'eval': seed: only synthetic"):
+        load_recipe(qat, ["eval.seed=11", "eval.data=/data/speed"])
+    with pytest.raises(UserError, match=r"field 'eval.seed'"):
+        load_recipe(qat, ["eval.seed=-1"])
+
+
+def test_eval_seed_renders_other_images_than_the_split():
+    from murso_edge.data.sources import open_dataset
+    from murso_edge.model.checkpoint import load_checkpoint
+
+    _, meta = load_checkpoint(ROOT / "models" / "reference-8bins.pt")
+    a = open_dataset("synthetic", "test", meta, 2)
+    b = open_dataset("synthetic", "test", meta, 2, seed=11)
+    c = open_dataset("synthetic", "test", meta, 2, seed=3)  # the test split's own seed
+    assert not (a[0].image == b[0].image).all()
+    assert (a[0].image == c[0].image).all()

@@ -108,6 +108,7 @@ def evaluate(
     data: str = typer.Option("synthetic", "--data", help="'synthetic' or a SPEED / SPEED+ root folder."),
     split: str = typer.Option("test", "--split", help="Split name (synthetic: train/val/calib/test)."),
     n: int | None = typer.Option(None, "--n", help="Number of images (synthetic default 500; SPEED: all)."),
+    seed: int | None = typer.Option(None, "--seed", help="Synthetic: render this seed instead of the split's own."),
     bins: int | None = typer.Option(None, "--bins", help="Fail unless the model has this many bins."),
     batch_size: int = typer.Option(32, "--batch-size"),
     json_out: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON here."),
@@ -125,11 +126,13 @@ def evaluate(
         raise UserError(f"--n {n}: expected a number of images >= 1")
     if batch_size < 1:
         raise UserError(f"--batch-size {batch_size}: expected >= 1")
+    if seed is not None and (seed < 0 or data != "synthetic"):
+        raise UserError(f"--seed {seed}: expected a non-negative seed, and only with --data synthetic")
     for target in (json_out, submission):  # refuse a bad output path before the evaluation, not after it
         if target is not None:
             guard_output_file(target, [model, data])
     predict, meta = open_predictor(model, expect_bins=bins if bins is not None else "any")
-    ds = open_dataset(data, split, meta, n)
+    ds = open_dataset(data, split, meta, n, seed)
     preds = predict_dataset(predict, ds, meta.preprocessing, batch_size, progress="evaluate")
     if submission is not None:
         write_submission(submission, list(preds["names"]), preds["q_pred"], preds["t_pred"])
@@ -141,7 +144,7 @@ def evaluate(
     if json_out is not None:
         from murso_edge.metrics import summary
 
-        write_json_atomic(json_out, {"model": str(model), "data": data, "split": split, **summary(res)})
+        write_json_atomic(json_out, {"model": str(model), "data": data, "split": split, "seed": seed, **summary(res)})
 
 
 @app.command()
