@@ -1,5 +1,5 @@
 # Control for the QAT table: the float model fine-tuned exactly as the qat stages of recipes/qat-int8.yaml,
-# qat-int8-per-tensor.yaml and qat-int8-pow2.yaml fine-tune (same 1600 images, seed, batch, optimiser, schedule,
+# qat-int8-per-tensor.yaml and qat-int8-pow2.yaml fine-tune (same 4800 images, seed, batch, optimiser, schedule,
 # distillation), without quantization. Its fp32 candidate tells what the fine-tuning alone does to ESA, so the QAT
 # rows can be read as quantization effects.
 #   murso-edge quantize --recipe recipes/finetune-control.yaml
@@ -14,7 +14,7 @@ stages:
     zero_dead_channels: true        # BatchNorm variance ~0: constant in training (docs/quantization.md)
   - kind: equalize                  # cross-layer equalisation, ReLU6 kept exact on the calibration images
   - kind: finetune
-    images: 1600
+    images: 4800
     batch_size: 16
     optim: {name: adamw, lr: 1.0e-5, schedule: cosine, grad_clip: 5.0}
     distill: {temperature: 1.0, ori_weight: 1.0, pos_weight: 10.0, pos_loss: l1, label_weight: 1.0}

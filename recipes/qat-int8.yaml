@@ -21,10 +21,10 @@ stages:
   - kind: qat
     name: qat-per-channel
     scheme: {weights: per_channel, activations: uint8, keep_float: ["features.0.0"]}
-    images: 1600                      # fine-tuning images (on-the-fly synthetic, seed 20); ~20 img/s on 2 cores
+    images: 4800                      # fine-tuning images (on-the-fly synthetic, seed 20); ~17-20 img/s on 2 cores
     batch_size: 16
     optim: {name: adamw, lr: 1.0e-5, schedule: cosine, grad_clip: 5.0}   # lr 1e-4 cost +2.8 % in float alone
-    freeze_observers_after_images: 800
+    freeze_observers_after_images: 2400
     distill: {temperature: 1.0, ori_weight: 1.0, pos_weight: 10.0, pos_loss: l1, label_weight: 1.0}
   - kind: bias_correction
     per_channel: true
