@@ -127,3 +127,17 @@ def test_wrong_bins_weights_rejected(tmp_path):
     torch.save(ck, tmp_path / "bad.pt")
     with pytest.raises(UserError, match=r"do not fit the declared model \(bins=8\).*ori.1.weight"):
         load_checkpoint(tmp_path / "bad.pt")
+
+
+def test_evaluate_seed_scores_other_images_and_is_refused_off_synthetic(tiny_checkpoint, tmp_path):
+    def esa(*extra):
+        out = tmp_path / f"m{len(extra)}.json"
+        r = _run("evaluate", "--model", str(tiny_checkpoint), "--n", "4", "--json", str(out), *extra)
+        assert r.exit_code == 0, r.output
+        return json.loads(out.read_text())
+
+    plain, seeded, own = esa(), esa("--seed", "11"), esa("--seed", "3", "--split", "test")
+    assert seeded["seed"] == 11 and seeded["esa"] != plain["esa"]
+    assert own["esa"] == plain["esa"]  # seed 3 is the test split's own seed
+    r = _run("evaluate", "--model", str(tiny_checkpoint), "--data", str(tmp_path), "--seed", "11")
+    assert r.exit_code == 2 and "--seed 11" in r.output
