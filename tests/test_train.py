@@ -181,3 +181,71 @@ def test_finetune_keep_best_returns_the_best_state_on_validation(tiny_checkpoint
     again = evaluate_predictor(torch_predictor(out.model), val, meta.preprocessing, 8)[0]["esa"]
     assert again == pytest.approx(scores[kb["kept_images"]], rel=1e-6)
     assert out.model is not model
+
+
+def test_weight_average_by_hand():
+    """EMA and uniform averages of a known weight sequence, computed by hand: ema(0.5) of 0, 2, 4 -> 2.5 after
+    0 -> 1 -> 2.5; uniform mean of 0, 2, 4 = 2. Steps before ``start_images`` take no part."""
+    from murso_edge.train.average import ParamAverager, WeightAverage
+
+    for cfg, expect in [(WeightAverage(method="ema", decay=0.5, start_images=8), 2.5),
+                        (WeightAverage(method="uniform", start_images=8), 2.0)]:  # fmt: skip
+        lin = torch.nn.Linear(1, 1, bias=False)
+        avg = ParamAverager(cfg)
+        for seen, w in [(0, 100.0), (4, -50.0), (8, 0.0), (12, 2.0)]:
+            lin.weight.data.fill_(w)
+            avg.on_step(lin, seen)
+        lin.weight.data.fill_(4.0)  # the last step's result
+        rec = avg.finish(lin)
+        assert lin.weight.item() == pytest.approx(expect)
+        assert rec["averaged_states"] == 3 and rec["from_images"] == 8
+
+
+def test_finetune_average_is_the_ema_of_the_trajectory(tiny_checkpoint, tmp_path):
+    """The stage's averaged weights equal an EMA computed here from the weights a plain run passes through."""
+    import copy
+
+    from murso_edge.data.sources import open_dataset
+    from murso_edge.pipeline.base import StageContext
+    from murso_edge.train.finetune import FinetuneSettings, finetune_model
+
+    model, meta = load_checkpoint(tiny_checkpoint)
+    ctx = StageContext(meta=meta, seed=0, stage_dir=tmp_path, baseline=model, eval_data=None, eval_batch_size=8,
+                       calibration_data=None, evaluate_torch=None, evaluate_onnx=None)  # fmt: skip
+    base = {"images": 24, "batch_size": 4, "optim": {"lr": 3e-3}, "threads": 1}
+    trail: list[tuple[int, torch.Tensor]] = []
+
+    class Record:
+        def on_step(self, m, seen):
+            trail.append((seen, m.pos[0].weight.detach().clone()))
+
+    plain = copy.deepcopy(model)
+    finetune_model(FinetuneSettings.model_validate(base), plain, ctx, plain.config, callbacks=[Record()])
+    trail.append((24, plain.pos[0].weight.detach().clone()))
+    expect = None
+    for seen, w in trail:
+        if seen >= 12:
+            expect = w.clone() if expect is None else 0.8 * expect + 0.2 * w
+    averaged = copy.deepcopy(model)
+    cfg = FinetuneSettings.model_validate({**base, "average": {"decay": 0.8, "start_images": 12}})
+    state = finetune_model(cfg, averaged, ctx, averaged.config)
+    assert state.average == {"method": "ema", "from_images": 12, "averaged_states": 4, "decay": 0.8}
+    assert torch.allclose(averaged.pos[0].weight, expect, atol=1e-7)
+    assert not torch.allclose(averaged.pos[0].weight, plain.pos[0].weight, atol=1e-6)
+
+
+def test_average_settings_refuse_ambiguous_or_empty_averaging():
+    from pydantic import ValidationError
+
+    from murso_edge.qat.stage import QatSettings
+    from murso_edge.train.finetune import FinetuneSettings
+
+    with pytest.raises(ValidationError, match="keep_best"):
+        FinetuneSettings(images=100, average={"start_images": 50}, keep_best={})
+    with pytest.raises(ValidationError, match="not before the run's end"):
+        FinetuneSettings(images=100, average={"start_images": 100})
+    with pytest.raises(ValidationError, match="before the observers freeze"):
+        QatSettings(images=100, freeze_observers_after_images=60, average={"start_images": 40})
+    with pytest.raises(ValidationError, match="before the observers freeze"):
+        QatSettings(images=100, average={"start_images": 40})
+    assert QatSettings(images=100, freeze_observers_after_images=60, average={"start_images": 60}).average

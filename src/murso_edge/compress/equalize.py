@@ -174,5 +174,6 @@ def per_tensor_step_ratio(before: nn.Module, after: nn.Module) -> float:
     ratios = []
     for (_, a), (_, b) in zip(before.named_modules(), after.named_modules(), strict=True):
         if isinstance(a, nn.Conv2d) and isinstance(b, nn.Conv2d):
-            ratios.append(float(b.weight.abs().max() / a.weight.abs().max().clamp_min(1e-12)))
+            wa, wb = a.weight.detach(), b.weight.detach()
+            ratios.append(float(wb.abs().max() / wa.abs().max().clamp_min(1e-12)))
     return float(torch.tensor(ratios).median()) if ratios else 1.0

@@ -24,7 +24,7 @@ from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
 from murso_edge.qat.scheme import QatScheme
 from murso_edge.train.engine import DistillSettings, ranks_weight_sha256
-from murso_edge.train.finetune import FinetuneOptim, FitSettings, finetune_model
+from murso_edge.train.finetune import FinetuneOptim, FitSettings, check_end_state, finetune_model
 from murso_edge.train.keep_best import BestKeeper, KeepBest
 
 
@@ -55,6 +55,14 @@ class QatSettings(FitSettings, StageSettings):
             raise ValueError(
                 "freeze_bn_after_images: qat folds BatchNorm into the convolutions before training (docs/qat.md), "
                 "so there are no BatchNorm statistics to freeze"
+            )
+        check_end_state(self)
+        a, f = self.average, self.freeze_observers_after_images
+        if a is not None and (f is None or a.start_images < f):
+            raise ValueError(
+                f"average.start_images: {a.start_images} is before the observers freeze "
+                f"(freeze_observers_after_images: {f}); weights averaged across changing quantization grids "
+                "would be quantized on a grid none of them was trained on"
             )
         return self
 
@@ -111,6 +119,7 @@ def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tupl
     details = {
         "distributed": distributed,
         "keep_best": keeper.record() if keeper is not None else None,
+        "average": state.average if state else None,
         "scheme": cfg.scheme.describe(),
         "batchnorm": "folded before export",
         "quantized_layers": len(quantizer.quantized),

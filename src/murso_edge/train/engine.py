@@ -51,6 +51,7 @@ class FitState:
     images_seen: int = 0
     log: list[dict[str, Any]] = field(default_factory=list)
     wall_s: float = 0.0
+    average: dict[str, Any] | None = None  # set when the run ended on averaged weights (train/average.py)
 
     def as_dict(self) -> dict[str, Any]:
         return {"images_seen": self.images_seen, "log": self.log, "wall_s": self.wall_s}

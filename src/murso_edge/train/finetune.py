@@ -13,7 +13,7 @@ import math
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from murso_edge.data.augment import AugmentSpec
 from murso_edge.data.geometry import Camera
@@ -21,6 +21,7 @@ from murso_edge.data.synthetic import SPLIT_SEEDS, SceneSpec, SyntheticDataset
 from murso_edge.errors import UserError
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import StageContext, StageOutcome, StageSettings
+from murso_edge.train.average import ParamAverager, WeightAverage
 from murso_edge.train.engine import (
     DistillSettings,
     FitState,
@@ -70,6 +71,8 @@ class FitSettings(_Strict):
     # where the fine-tuning runs; the stage's model comes back to the CPU afterwards (export and onnxruntime
     # scoring are CPU work). Under torchrun with cuda: one GPU per rank (LOCAL_RANK), nccl.
     device: Literal["cpu", "cuda", "auto"] = "cpu"
+    # weight averaging over the end of the run (train/average.py); None: the weights of the last step
+    average: WeightAverage | None = None
 
 
 def resolve_device(name: str) -> str:
@@ -87,6 +90,21 @@ class FinetuneSettings(FitSettings, StageSettings):
     kind: Literal["finetune"] = "finetune"
     # best state on validation images (train/keep_best.py); None (the default, as before): the state at the end
     keep_best: KeepBest | None = None
+
+    @model_validator(mode="after")
+    def _one_end_state(self) -> FinetuneSettings:
+        check_end_state(self)
+        return self
+
+
+def check_end_state(cfg: FitSettings) -> None:
+    """``average`` and ``keep_best`` each pick the state a run ends on; together the choice would be ambiguous."""
+    if cfg.average is not None and getattr(cfg, "keep_best", None) is not None:
+        raise ValueError("average and keep_best both choose the final weights; set one of them")
+    if cfg.average is not None and cfg.average.start_images >= cfg.images:
+        raise ValueError(
+            f"average.start_images: {cfg.average.start_images} is not before the run's end (images: {cfg.images})"
+        )
 
 
 def schedule_fn(settings: FitSettings):
@@ -147,6 +165,9 @@ def finetune_model(
     cbs = list(callbacks)
     if settings.freeze_bn_after_images is not None:
         cbs.append(FreezeBatchNorm(settings.freeze_bn_after_images))
+    averager = ParamAverager(settings.average) if settings.average is not None else None
+    if averager is not None:
+        cbs.append(averager)
     state = fit(
         model,
         synthetic_stream(settings, ctx),
@@ -169,6 +190,8 @@ def finetune_model(
         device=device,
         hooks=hooks,
     )
+    if averager is not None:
+        state.average = averager.finish(model)
     if device != "cpu":
         model.to("cpu")
     return state
@@ -180,6 +203,8 @@ def run_finetune(cfg: FinetuneSettings, model: MobileURSONet, ctx: StageContext)
     hooks = keeper.hooks(student) if keeper is not None else None
     state = finetune_model(cfg, student, ctx, student.config, hooks=hooks)
     details = {"images": state.images_seen, "wall_s": round(state.wall_s, 1), "distill": cfg.distill is not None}
+    if state.average is not None:
+        details["average"] = state.average
     dist = ranks_weight_sha256(student)
     if dist is not None:
         details["distributed"] = dist
