@@ -8,3 +8,19 @@ scales for a PTQ model) and :func:`describe_qdq` (what a QDQ file really contain
 Nothing is imported here: importing torchao takes seconds and prints warnings about CUDA kernels, and parsing a
 recipe (which names the ``qat`` stage's settings) must not pay for it. Import the modules you use.
 """
+
+import logging
+
+
+class _DropKernelNoise(logging.Filter):
+    """torchao logs a WARNING for every optional CUDA kernel library it cannot load (mxfp8, cutlass) and torch's
+    pytree one for an Enum torchao registers: on a CPU host neither says anything to the user, and both landed
+    in the middle of the stage's progress output. Every other message from these loggers passes."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = record.getMessage()
+        return not (msg.startswith("Failed to load") and ".so" in msg) and "is an Enum subclass" not in msg
+
+
+for _name in ("torchao", "torch.utils._pytree"):
+    logging.getLogger(_name).addFilter(_DropKernelNoise())
