@@ -249,3 +249,24 @@ def test_average_settings_refuse_ambiguous_or_empty_averaging():
     with pytest.raises(ValidationError, match="before the observers freeze"):
         QatSettings(images=100, average={"start_images": 40})
     assert QatSettings(images=100, freeze_observers_after_images=60, average={"start_images": 60}).average
+
+
+def test_mode_margin_loss_by_hand():
+    """Bins at four orthogonal quaternions, teacher masses 0.55 / 0.45 on the first two (M_t = diag(.55, .45, 0,
+    0): g_t = 0.1). A student that swaps them (g_s = -0.1) costs (0.5 * 0.1 + 0.1) / 0.1 = 1.5; one that keeps
+    them costs 0; one at 0.52 / 0.48 (g_s = 0.04 < 0.05) costs 0.01 / 0.1 = 0.1. Two such images average."""
+    from murso_edge.train.losses import mode_margin_loss
+
+    h = torch.eye(4)
+
+    def logits(*p):
+        return torch.log(torch.tensor([list(p) + [1e-12] * (4 - len(p))]))
+
+    t = logits(0.55, 0.45)
+    assert mode_margin_loss(logits(0.45, 0.55), t, h).item() == pytest.approx(1.5, abs=1e-5)
+    assert mode_margin_loss(t, t, h).item() == pytest.approx(0.0, abs=1e-6)
+    assert mode_margin_loss(logits(0.52, 0.48), t, h).item() == pytest.approx(0.1, abs=1e-5)
+    both = mode_margin_loss(torch.cat([logits(0.45, 0.55), t]), torch.cat([t, t]), h)
+    assert both.item() == pytest.approx(0.75, abs=1e-5)
+    # clearly unimodal teacher (g_t = 0.8): a student at 0.6 / 0.4 (g_s = 0.2 < 0.4) costs 0.2 / 0.8
+    assert mode_margin_loss(logits(0.6, 0.4), logits(0.9, 0.1), h).item() == pytest.approx(0.25, abs=1e-5)

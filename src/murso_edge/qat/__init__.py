@@ -13,14 +13,15 @@ import logging
 
 
 class _DropKernelNoise(logging.Filter):
-    """torchao logs a WARNING for every optional CUDA kernel library it cannot load (mxfp8, cutlass) and torch's
+    """torchao logs a WARNING for every optional CUDA kernel library it cannot load (mxfp8, cutlass, triton) and torch's
     pytree one for an Enum torchao registers: on a CPU host neither says anything to the user, and both landed
     in the middle of the stage's progress output. Every other message from these loggers passes."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         msg = record.getMessage()
-        return not (msg.startswith("Failed to load") and ".so" in msg) and "is an Enum subclass" not in msg
+        kernel = (msg.startswith("Failed to load") and ".so" in msg) or "Detected no triton" in msg
+        return not kernel and "is an Enum subclass" not in msg
 
 
-for _name in ("torchao", "torch.utils._pytree"):
+for _name in ("torchao", "torchao.kernel.intmm", "torch.utils._pytree"):
     logging.getLogger(_name).addFilter(_DropKernelNoise())

@@ -42,6 +42,9 @@ class DistillSettings(BaseModel):
     pos_weight: float = Field(1.0, ge=0)
     pos_loss: Literal["l1", "l2"] = "l1"
     label_weight: float = Field(1.0, ge=0)  # weight of the ordinary (label) loss beside the distillation terms
+    # keep the teacher's choice between two near-equal orientation modes (train/losses.py::mode_margin_loss); 0: off
+    margin_weight: float = Field(0.0, ge=0)
+    margin_keep: float = Field(0.5, ge=0, le=1)
 
 
 @dataclass
@@ -239,6 +242,9 @@ def fit(
                 distill.ori_weight,
                 distill.pos_weight,
                 distill.pos_loss,
+                distill.margin_weight,
+                distill.margin_keep,
+                h_bins,
             )
             loss = distill.label_weight * loss + l_dist
         optimizer.zero_grad(set_to_none=True)

@@ -68,8 +68,12 @@ def distillation_loss(
     ori_weight: float = 1.0,
     pos_weight: float = 1.0,
     pos_loss: str = "l1",
+    margin_weight: float = 0.0,
+    margin_keep: float = 0.5,
+    h: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``ori_weight * T^2 * KL(teacher || student)`` over the student's bins + ``pos_weight * |pos_s - pos_t|``."""
+    """``ori_weight * T^2 * KL(teacher || student)`` over the student's bins + ``pos_weight * |pos_s - pos_t|``
+    (+ ``margin_weight *`` :func:`mode_margin_loss` on the bins ``h`` when set)."""
     cols = teacher_columns(student, teacher)
     if cols is not None:
         t_ori = t_ori[:, cols.to(t_ori.device)]
@@ -82,7 +86,39 @@ def distillation_loss(
             ss = torch.log_softmax(s_ori.float() / temperature, dim=1)
             kl = (tt.exp() * (tt - ss)).sum(dim=1).mean()
             loss = loss + ori_weight * temperature**2 * kl
+    if margin_weight and student.bins is not None:
+        if h is None:
+            raise ValueError("margin_weight needs the student's bin quaternions h")
+        loss = loss + margin_weight * mode_margin_loss(s_ori, t_ori, h, margin_keep)
     if pos_weight:
         d = s_pos - t_pos
         loss = loss + pos_weight * (d.abs().mean() if pos_loss == "l1" else (d * d).mean())
     return loss
+
+
+def _mean_outer(logits: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """(B, 4, 4) ``sum_i p_i h_i h_i^T``: the matrix whose dominant eigenvector is the decoded orientation."""
+    p = torch.softmax(logits.float(), dim=1)
+    return torch.einsum("bk,ki,kj->bij", p, h, h)
+
+
+def mode_margin_loss(s_ori: torch.Tensor, t_ori: torch.Tensor, h: torch.Tensor, keep: float = 0.5,
+                     floor: float = 1e-2) -> torch.Tensor:  # fmt: skip
+    """Keep the teacher's choice between the two leading orientation modes.
+
+    The decoded orientation is the dominant eigenvector v1 of ``M = sum_i p_i h_i h_i^T``. On near-symmetric views
+    the distribution is bimodal and the teacher's two leading eigenvalues are close; a small change to the student
+    (quantization noise, a fine-tuning step) can swap them, and the decoded orientation jumps by up to pi
+    ("flips", docs/qat.md). KL over the bins barely sees that swap, because the two modes' masses move by a little.
+    This term measures the student's margin along the teacher's eigenvectors, ``g_s = v1' M_s v1 - v2' M_s v2``
+    (linear in the student's probabilities: no eigen-decomposition to differentiate), and penalises it where it
+    falls below ``keep`` times the teacher's ``g_t = lambda1 - lambda2``, relative to ``g_t`` (floored at
+    ``floor``): inactive on images the student decodes as clearly as the teacher, strongest on the bimodal ones.
+    """
+    with torch.no_grad():
+        vals, vecs = torch.linalg.eigh(_mean_outer(t_ori, h).double())
+        v1, v2 = vecs[:, :, -1].float(), vecs[:, :, -2].float()
+        g_t = (vals[:, -1] - vals[:, -2]).float()
+    m_s = _mean_outer(s_ori, h)
+    g_s = torch.einsum("bi,bij,bj->b", v1, m_s, v1) - torch.einsum("bi,bij,bj->b", v2, m_s, v2)
+    return (torch.relu(keep * g_t - g_s) / g_t.clamp_min(floor)).mean()
