@@ -434,8 +434,9 @@ def test_qat_settings_refuse_batchnorm_freezing_and_recipes_parse():
 
 
 def test_qat_under_torchrun_two_gloo_ranks_end_with_identical_weights(tiny_checkpoint, tmp_path):
-    """`torchrun --nproc_per_node 2 -m murso_edge.cli.main quantize` with a qat and a finetune stage: both ranks
-    train (DistributedDataParallel over gloo, each its own shard), gather their weight checksums, and agree; rank
+    """`torchrun --nproc_per_node 2 -m murso_edge.cli.main quantize` with a qat (weight averaging and the margin
+    term on) and a finetune stage: both ranks train (DistributedDataParallel over gloo, each its own shard), gather
+    their weight checksums, and agree; rank
     0 alone writes the output (one report, the QAT artifact, no scratch left by rank 1)."""
     import json
     import socket
@@ -458,7 +459,15 @@ def test_qat_under_torchrun_two_gloo_ranks_end_with_identical_weights(tiny_check
         "stages": [
             {"kind": "fold_bn"},
             {"kind": "ptq", "name": "ptq"},
-            {"kind": "qat", "name": "qat", "scheme": {"weights": "per_tensor"}, **train},
+            {
+                "kind": "qat",
+                "name": "qat",
+                "scheme": {"weights": "per_tensor"},
+                **train,
+                "freeze_observers_after_images": 8,
+                "average": {"start_images": 8},
+                "distill": {"margin_weight": 1.0, "label_weight": 0.0},
+            },
             {"kind": "finetune", **train},
         ],
         "output": str(tmp_path / "out"),
@@ -478,6 +487,9 @@ def test_qat_under_torchrun_two_gloo_ranks_end_with_identical_weights(tiny_check
         sums = d["rank_weight_sha256"]
         assert len(sums) == 2 and sums[0] == sums[1], kind
         assert stages[kind]["details"]["images"] == 16  # 2 steps of 2 ranks x 4 images
+    # weights averaged on every rank alike: the state after step 1 (8 images) and the final one
+    assert stages["qat"]["details"]["average"] == {"method": "ema", "from_images": 8, "averaged_states": 2,
+                                                   "decay": 0.98}  # fmt: skip
     assert {"ptq", "qat", "fp32"} <= set(report["candidates"])
     assert report["final"] == "ptq" and report["esa"] == report["candidates"]["ptq"]["metrics"]["esa"]
     assert sorted(x.name for x in (tmp_path / "out").iterdir() if x.suffix == ".onnx") == [

@@ -205,7 +205,6 @@ def test_finetune_average_is_the_ema_of_the_trajectory(tiny_checkpoint, tmp_path
     """The stage's averaged weights equal an EMA computed here from the weights a plain run passes through."""
     import copy
 
-    from murso_edge.data.sources import open_dataset
     from murso_edge.pipeline.base import StageContext
     from murso_edge.train.finetune import FinetuneSettings, finetune_model
 
