@@ -49,3 +49,22 @@ def test_distance_breakdown_groups_images():
 
 def test_g_factor():
     assert g_factor(0.1555, 0.0571) == pytest.approx(2.7, abs=0.05)
+
+
+def test_flip_split_by_hand():
+    """benchmarks/flip_split.py: float scores 1, 1, 1, 1 (sum 4); a model at 1, 1 + pi, 0.7, 1.1: ESA +
+    (pi - 0.3 + 0.1) / 4 = +73.5 %; one flip up (pi / 4 = +78.5 %), the rest (-0.3 + 0.1) / 4 = -5 %, mean
+    |change| of the rest (0 + 0.3 + 0.1) / 3 = 0.1333."""
+    import importlib.util
+    import math
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "flip_split.py"
+    spec = importlib.util.spec_from_file_location("flip_split", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    r = mod.split(np.ones(4), np.array([1.0, 1.0 + math.pi, 0.7, 1.1]), 0.5)
+    assert r["esa_rel_pct"] == pytest.approx(100 * (math.pi - 0.2) / 4)
+    assert (r["flips"], r["up"], r["down"]) == (1, 1, 0)
+    assert r["flips_pct"] == pytest.approx(100 * math.pi / 4) and r["rest_pct"] == pytest.approx(-5.0)
+    assert r["rest_mean_abs"] == pytest.approx(0.4 / 3)
