@@ -1,7 +1,7 @@
 # Control row: per-channel int8 weights with the stem conv kept float, uint8 activations: today's PTQ recipe
 # (recipes/int8.yaml), trained with fake quantization. One report holds the matching PTQ twins: minmax, and
-# minmax after bias correction (the best per-channel PTQ of recipes/ptq-sweep.yaml). The float fine-tuning control
-# with the same images and settings (the same for all three QAT recipes): recipes/finetune-control.yaml
+# minmax after bias correction. The float fine-tuning control with the same images and settings:
+# recipes/finetune-control-distill.yaml
 #   murso-edge quantize --recipe recipes/qat-int8.yaml
 format_version: 2
 name: qat-int8
@@ -25,7 +25,9 @@ stages:
     batch_size: 16
     optim: {name: adamw, lr: 1.0e-5, schedule: cosine, grad_clip: 5.0}   # lr 1e-4 cost +2.8 % in float alone
     freeze_observers_after_images: 2400
-    distill: {temperature: 1.0, ori_weight: 1.0, pos_weight: 10.0, pos_loss: l1, label_weight: 1.0}
+    # distillation only: per-channel PTQ is already within noise of the float model, and the label loss moved the
+    # QAT model further from it than quantization did (docs/qat.md, "Per-channel QAT distils only")
+    distill: {temperature: 1.0, ori_weight: 1.0, pos_weight: 10.0, pos_loss: l1, label_weight: 0.0}
   - kind: bias_correction
     per_channel: true
   - kind: ptq
