@@ -269,3 +269,20 @@ def test_mode_margin_loss_by_hand():
     assert both.item() == pytest.approx(0.75, abs=1e-5)
     # clearly unimodal teacher (g_t = 0.8): a student at 0.6 / 0.4 (g_s = 0.2 < 0.4) costs 0.2 / 0.8
     assert mode_margin_loss(logits(0.6, 0.4), logits(0.9, 0.1), h).item() == pytest.approx(0.25, abs=1e-5)
+
+
+def test_margin_term_on_a_regression_head_is_a_user_error(tmp_path):
+    """The mode-margin term needs orientation bins; on a regression head it is refused by name, before training."""
+    from murso_edge.errors import UserError
+    from murso_edge.model import MobileURSONet
+    from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
+    from murso_edge.pipeline.base import StageContext
+    from murso_edge.train.finetune import FinetuneSettings, finetune_model
+
+    model = MobileURSONet(bins=None, position_encoding="uv_logz")
+    meta = CheckpointMeta(preprocessing=Preprocessing(input_width=64, input_height=40))
+    ctx = StageContext(meta=meta, seed=0, stage_dir=tmp_path, baseline=model, eval_data=None, eval_batch_size=8,
+                       calibration_data=None, evaluate_torch=None, evaluate_onnx=None)  # fmt: skip
+    cfg = FinetuneSettings.model_validate({"images": 8, "batch_size": 4, "distill": {"margin_weight": 1.0}})
+    with pytest.raises(UserError, match="distill.margin_weight"):
+        finetune_model(cfg, model, ctx, model.config)

@@ -156,6 +156,11 @@ def finetune_model(
     torch.manual_seed(ctx.seed)
     device = resolve_device(settings.device)
     teacher = ctx.baseline if settings.distill is not None else None
+    if settings.distill is not None and settings.distill.margin_weight and head.bins is None:
+        raise UserError(
+            "field 'distill.margin_weight': the model's orientation head is a regression (no bins); the margin "
+            "term compares orientation modes over bins"
+        )
     if device != "cpu":
         model.to(device)  # before the optimiser is built, so it holds the device's parameters
         teacher = copy.deepcopy(teacher).to(device) if teacher is not None else None  # the baseline stays put
