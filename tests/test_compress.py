@@ -188,7 +188,7 @@ def test_equalize_keeping_relu6_preserves_the_function_on_its_calibration_images
         assert max(float((a - b).abs().max()) for a, b in zip(f(x), unbounded(x))) > 1e-2
 
     def spread(m: nn.Module) -> float:  # median over convs of largest / median channel range: per-tensor's enemy
-        r = [c.weight.abs().flatten(1).amax(1) for c in m.modules() if isinstance(c, nn.Conv2d)]
+        r = [c.weight.detach().abs().flatten(1).amax(1) for c in m.modules() if isinstance(c, nn.Conv2d)]
         return float(torch.stack([v.max() / v.median() for v in r]).median())
 
     assert spread(e) < 0.9 * spread(f)
