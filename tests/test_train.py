@@ -245,7 +245,7 @@ def test_average_settings_refuse_ambiguous_or_empty_averaging():
         FinetuneSettings(images=100, average={"start_images": 100})
     with pytest.raises(ValidationError, match="before the observers freeze"):
         QatSettings(images=100, freeze_observers_after_images=60, average={"start_images": 40})
-    with pytest.raises(ValidationError, match="before the observers freeze"):
+    with pytest.raises(ValidationError, match="needs freeze_observers_after_images"):
         QatSettings(images=100, average={"start_images": 40})
     assert QatSettings(images=100, freeze_observers_after_images=60, average={"start_images": 60}).average
 
