@@ -58,16 +58,13 @@ class QatSettings(FitSettings, StageSettings):
             )
         check_end_state(self)
         a, f = self.average, self.freeze_observers_after_images
-        if a is not None and f is None:
+        if a is not None and (f is None or a.start_images < f):
+            where = "needs freeze_observers_after_images" if f is None else (
+                f"average.start_images: {a.start_images} is before the observers freeze at {f}"
+            )  # fmt: skip
             raise ValueError(
-                "average: needs freeze_observers_after_images (observers that follow the training to its end would "
-                "quantize the averaged weights on a grid none of them was trained on)"
-            )
-        if a is not None and a.start_images < f:
-            raise ValueError(
-                f"average.start_images: {a.start_images} is before the observers freeze "
-                f"(freeze_observers_after_images: {f}); weights averaged across changing quantization grids "
-                "would be quantized on a grid none of them was trained on"
+                f"average: {where}; weights averaged across changing quantization grids would be quantized on a "
+                "grid none of them was trained on"
             )
         return self
 

@@ -42,13 +42,9 @@ class ParamAverager:
         self.started_at: int | None = None
         self._fn = get_ema_multi_avg_fn(cfg.decay) if cfg.method == "ema" else get_swa_multi_avg_fn()
 
-    @staticmethod
-    def _params(model: torch.nn.Module) -> list[torch.Tensor]:
-        return [p.detach() for p in model.parameters()]
-
     @torch.no_grad()
     def _update(self, model: torch.nn.Module) -> None:
-        current = self._params(model)
+        current = [p.detach() for p in model.parameters()]
         if self.avg is None:
             self.avg = [p.clone() for p in current]
         else:
@@ -67,10 +63,8 @@ class ParamAverager:
         if self.started_at is None:
             return {"method": self.cfg.method, "averaged_states": 0, "note": "run ended before start_images"}
         self._update(model)
-        for p, a in zip(model.parameters(), self.avg or [], strict=True):
+        assert self.avg is not None  # _update has run
+        for p, a in zip(model.parameters(), self.avg, strict=True):
             p.copy_(a)
-        out: dict[str, object] = {"method": self.cfg.method, "from_images": self.started_at}
-        out["averaged_states"] = self.n_averaged
-        if self.cfg.method == "ema":
-            out["decay"] = self.cfg.decay
-        return out
+        out = {"method": self.cfg.method, "from_images": self.started_at, "averaged_states": self.n_averaged}
+        return out | ({"decay": self.cfg.decay} if self.cfg.method == "ema" else {})
