@@ -60,7 +60,7 @@ class QatSettings(FitSettings, StageSettings):
         a, f = self.average, self.freeze_observers_after_images
         if a is not None and (f is None or a.start_images < f):
             where = "needs freeze_observers_after_images" if f is None else (
-                f"average.start_images: {a.start_images} is before the observers freeze at {f}"
+                f"start_images {a.start_images} is before the observers freeze at {f}"
             )  # fmt: skip
             raise ValueError(
                 f"average: {where}; weights averaged across changing quantization grids would be quantized on a "
