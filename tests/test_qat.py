@@ -177,6 +177,7 @@ SCHEMES = {
     "per_channel": QatScheme(weights="per_channel", keep_float=["features.0.0"]),
     "per_tensor": QatScheme(weights="per_tensor"),
     "pow2": QatScheme(weights="per_tensor", activations="int8", pow2=True),
+    "pow2_learned": QatScheme(weights="per_tensor", activations="int8", pow2=True, learn_scales="activations"),
 }
 
 
@@ -255,7 +256,8 @@ def test_artifact_is_what_its_scheme_claims(qat_artifact):
     assert [i.name for i in proto.graph.input] == ["image"] and [o.name for o in proto.graph.output] == ["pos", "ori"]
     assert proto.graph.input[0].type.tensor_type.shape.dim[0].dim_param  # dynamic batch
     assert d["ops"].get("Conv") == N_CONV and d["ops"].get("Gemm") == N_LINEAR
-    assert d["ops"].get("BatchNormalization") is None and d["ops"].get("Clip") == (35 if name == "pow2" else None)
+    pow2 = name.startswith("pow2")
+    assert d["ops"].get("BatchNormalization") is None and d["ops"].get("Clip") == (35 if pow2 else None)
     assert all(layer["int8"] for layer in d["layers"] if layer["node"] != STEM)
     assert scoped_name("features.0.0", "Conv") == STEM
     heads = [layer for layer in d["layers"] if layer["op"] == "Gemm"]
@@ -264,7 +266,7 @@ def test_artifact_is_what_its_scheme_claims(qat_artifact):
         assert d["float_layers"] == [STEM] and d["per_channel_weights"] and not d["weight_scales_scalar"]
         return
     assert d["float_layers"] == [] and d["weight_scales_scalar"] and d["per_channel_weights"] == []
-    if name == "pow2":
+    if pow2:
         assert d["all_pow2"] and d["not_pow2"] == [] and d["activation_dtypes"] == ["int8"]
         assert {s["zero_point"] for s in d["scales"] if s["role"] == "activation"} == {0}
     else:

@@ -43,6 +43,7 @@ from torchao.quantization.pt2e.quantize_pt2e import convert_pt2e, prepare_qat_pt
 
 from murso_edge.compress.fold import fold_batchnorm
 from murso_edge.model.ursonet import MobileURSONet, ModelConfig, decode_orientation, decode_position
+from murso_edge.qat.learned import start_learning
 from murso_edge.qat.observers import ActivationObserver, activation_observers, end_calibration
 from murso_edge.qat.quantizer import MursoQuantizer
 from murso_edge.qat.scheme import QatScheme
@@ -115,7 +116,8 @@ def calibrate(prepared: torch.fx.GraphModule, batches: Iterable[np.ndarray], ema
     """Set every observer's range from float activations (fake quantization off, as onnxruntime's MinMax
     calibrator sees them), then switch activation observers to a moving average with constant ``ema`` for
     fine-tuning. Observers with ``pow2_rounding: mse`` then pick their exponent in a second pass over the same
-    images (:func:`mse_pass`). Returns the number of images seen."""
+    images (:func:`mse_pass`). Learned scales (``learn_scales``) start from the calibrated ones.
+    Returns the number of images seen."""
     prepared.apply(disable_fake_quant)
     _set_bias_fake_quant(prepared, False)
     batches = [torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)) for x in batches]
@@ -132,6 +134,7 @@ def calibrate(prepared: torch.fx.GraphModule, batches: Iterable[np.ndarray], ema
     for m in prepared.modules():
         if isinstance(m, ActivationObserver):
             m.averaging_constant = ema
+    start_learning(prepared)
     return n
 
 

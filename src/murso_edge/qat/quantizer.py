@@ -33,6 +33,7 @@ from torchao.quantization.pt2e.quantizer import (
 )
 from torchao.quantization.pt2e.quantizer.quantizer import Q_ANNOTATION_KEY
 
+from murso_edge.qat.learned import LearnedScaleFakeQuantize
 from murso_edge.qat.observers import ActivationObserver, PerChannelWeightObserver, WeightObserver
 from murso_edge.qat.scheme import QatScheme
 
@@ -50,7 +51,8 @@ PASS_OPS = {aten.flatten.using_ints, aten.view.default, aten.reshape.default, at
 def activation_spec(scheme: QatScheme) -> QuantizationSpec:
     qmin, qmax = scheme.act_range
     sym = scheme.activations == "int8"
-    ctr = FakeQuantize.with_args(
+    fq = LearnedScaleFakeQuantize if scheme.learn_scales == "activations" else FakeQuantize
+    ctr = fq.with_args(
         observer=partial(ActivationObserver, pow2=scheme.pow2, pow2_rounding=scheme.pow2_rounding),
         quant_min=qmin,
         quant_max=qmax,

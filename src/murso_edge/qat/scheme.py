@@ -30,6 +30,9 @@ class QatScheme(BaseModel):
     pow2_rounding: Pow2Rounding = "up"
     keep_float: list[str] = []
     float_head_outputs: bool = True  # the Gemms' outputs (the pose itself) stay float, as in the PTQ artifact
+    # activations: every activation scale learned in log2 from its calibrated value (qat/learned.py, TQT);
+    # off: the observers' ranges (moving average), as before
+    learn_scales: Literal["off", "activations"] = "off"
 
     @model_validator(mode="after")
     def _check(self) -> QatScheme:
@@ -64,4 +67,5 @@ class QatScheme(BaseModel):
             "pow2_rounding": self.pow2_rounding if self.pow2 else None,
             "keep_float": list(self.keep_float),
             "float_head_outputs": self.float_head_outputs,
+            "learn_scales": self.learn_scales,
         }

@@ -48,6 +48,9 @@ class QatSettings(FitSettings, StageSettings):
     # best state on validation images (train/keep_best.py); None (default): the state at the end. Off by default:
     # with 300 validation images the choice disagreed with the 500 test images by up to 3 % ESA (docs/qat.md)
     keep_best: KeepBest | None = None
+    # peak learning rate of learned scales (scheme.learn_scales; log2 units, AdamW, same schedule as the weights):
+    # a scale needs steps of ~1e-2 in log2 to move at all over a few hundred steps, weights ~1e-5
+    scale_lr: float = Field(1e-2, gt=0, le=1)
 
     @model_validator(mode="after")
     def _check(self) -> QatSettings:
@@ -83,6 +86,7 @@ def _calibration(ctx: StageContext, cfg: QatSettings):
 
 def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tuple[Any, dict[str, Any]]:
     # torchao is imported here, not at module level: parsing a recipe must not pay for (or print warnings of) it
+    from murso_edge.qat.learned import SCALE_PARAM, learned_record
     from murso_edge.qat.prepare import (
         FakeQuantPose,
         FreezeObservers,
@@ -109,10 +113,11 @@ def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tupl
     if cfg.keep_best and ctx.writes and cfg.images:
         keeper = BestKeeper(cfg.keep_best, ctx, lambda m: FakeQuantPose(m, model.config), copy_graph, observers_paused)
     hooks = keeper.hooks(prepared) if keeper is not None else None
+    ratios = {SCALE_PARAM: cfg.scale_lr / cfg.optim.lr} if cfg.scheme.learn_scales != "off" else None
     if cfg.images > 0:
         state = finetune_model(
             cfg, prepared, ctx, model.config, callbacks=callbacks, train_mode=no_mode_switch, progress="qat",
-            hooks=hooks,
+            hooks=hooks, lr_ratios=ratios,
         )  # fmt: skip
     distributed = ranks_weight_sha256(prepared)  # every rank's trained weights, before rank 0 picks a state
     if keeper is not None:
@@ -130,6 +135,7 @@ def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tupl
         "images": state.images_seen if state else 0,
         "batch_size": cfg.batch_size,
         "distill": cfg.distill is not None,
+        "learned_scales": learned_record(prepared),
         "observers_frozen_at": next((c.frozen_at for c in callbacks if c.frozen_at is not None), None),
         "threads": torch.get_num_threads(),
         "calibration_s": round(t_cal, 1),

@@ -72,12 +72,35 @@ class FitHooks:
 
 
 def make_optimizer(
-    model: torch.nn.Module, name: str, lr: float, weight_decay: float = 0.0, momentum: float = 0.9
+    model: torch.nn.Module,
+    name: str,
+    lr: float,
+    weight_decay: float = 0.0,
+    momentum: float = 0.9,
+    lr_ratios: dict[str, float] | None = None,
 ) -> torch.optim.Optimizer:
-    """AdamW or SGD with weight decay on matrices/kernels only (not on biases, BatchNorm or quantizer scales)."""
-    decay = [p for p in model.parameters() if p.requires_grad and p.ndim > 1]
-    no_decay = [p for p in model.parameters() if p.requires_grad and p.ndim <= 1]
+    """AdamW or SGD with weight decay on matrices/kernels only (not on biases, BatchNorm or quantizer scales).
+
+    ``lr_ratios`` maps a parameter-name suffix to a learning-rate multiplier: those parameters get their own
+    group (no weight decay, ``lr_ratio`` kept in the group so the engine's schedule scales it too), e.g. learned
+    quantization scales, which need a far larger step than weights being fine-tuned."""
+    lr_ratios = lr_ratios or {}
+    special: dict[str, list[torch.nn.Parameter]] = {k: [] for k in lr_ratios}
+    decay, no_decay = [], []
+    for pname, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        key = next((k for k in lr_ratios if pname.endswith(k)), None)
+        if key is not None:
+            special[key].append(p)
+        else:
+            (decay if p.ndim > 1 else no_decay).append(p)
     groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    groups += [
+        {"params": ps, "weight_decay": 0.0, "lr_ratio": lr_ratios[k], "lr": lr * lr_ratios[k]}
+        for k, ps in special.items()
+        if ps
+    ]
     if name == "sgd":
         return torch.optim.SGD(groups, lr=lr, momentum=momentum)
     return torch.optim.AdamW(groups, lr=lr)
@@ -220,7 +243,7 @@ def fit(
         x, q, t = x.to(device, memory_format=memory_format), q.to(device), t.to(device)
         lr = schedule(state.images_seen)
         for g in optimizer.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g.get("lr_ratio", 1.0)
         for cb in callbacks:
             cb.on_step(model, state.images_seen)
         pos_out, ori_out = net(x)

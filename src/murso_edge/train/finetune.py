@@ -147,6 +147,7 @@ def finetune_model(
     train_mode=None,
     progress: str = "finetune",
     hooks=None,
+    lr_ratios: dict[str, float] | None = None,
 ) -> FitState:
     """Run the engine on ``model`` in place with the stage's data, schedule and distillation settings."""
     from murso_edge.train.loop import worker_init
@@ -165,8 +166,9 @@ def finetune_model(
         model.to(device)  # before the optimiser is built, so it holds the device's parameters
         teacher = copy.deepcopy(teacher).to(device) if teacher is not None else None  # the baseline stays put
     opt = make_optimizer(
-        model, settings.optim.name, settings.optim.lr, settings.optim.weight_decay, settings.optim.momentum
-    )
+        model, settings.optim.name, settings.optim.lr, settings.optim.weight_decay, settings.optim.momentum,
+        lr_ratios,
+    )  # fmt: skip
     cbs = list(callbacks)
     if settings.freeze_bn_after_images is not None:
         cbs.append(FreezeBatchNorm(settings.freeze_bn_after_images))

@@ -1,0 +1,105 @@
+"""Learned activation scales (TQT-style, log2): the gradient LSQ prescribes, power-of-two scales that stay powers of
+two while learning, the exponent a task loss asks for, a frozen grid, and the optimiser's own group for them."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from murso_edge.qat.learned import SCALE_PARAM, LearnedScaleFakeQuantize, learned_record, start_learning
+from murso_edge.qat.observers import ActivationObserver
+from murso_edge.qat.quantizer import activation_spec
+from murso_edge.qat.scheme import QatScheme
+from murso_edge.train.engine import make_optimizer
+
+
+def _fq(pow2: bool = True) -> LearnedScaleFakeQuantize:
+    scheme = QatScheme(weights="per_tensor", activations="int8", pow2=pow2, learn_scales="activations")
+    fq = activation_spec(scheme).observer_or_fake_quant_ctr()
+    assert isinstance(fq, LearnedScaleFakeQuantize) and isinstance(fq.activation_post_process, ActivationObserver)
+    return fq
+
+
+def _calibrated(fq: LearnedScaleFakeQuantize, amax: float) -> LearnedScaleFakeQuantize:
+    """Calibrate on [-amax, amax] (min/max), then switch to learning, as ``prepare.calibrate`` does."""
+    fq.disable_fake_quant()
+    fq(torch.tensor([-amax, amax]))
+    fq.activation_post_process.calibrating = False
+    fq.enable_fake_quant()
+    start_learning(fq)
+    return fq
+
+
+def test_scale_gradient_is_lsq_in_log2_by_hand():
+    # range 7.5 -> symmetric int8 scale 7.5 / 127.5 = 0.0588, rounded up to 2^-4 = 0.0625 (range +-7.94)
+    fq = _calibrated(_fq(), 7.5)
+    assert fq.scale.item() == 0.0625 and fq.log2_scale.item() == -4.0
+    x = torch.tensor([0.1, 0.03, 9.0, -9.0])
+    y = fq(x)
+    # 0.1 / 0.0625 = 1.6 -> 2; 0.03 / 0.0625 = 0.48 -> 0; 9 clips at 127; -9 clips at -128
+    np.testing.assert_allclose(y.detach().numpy(), [0.125, 0.0, 127 * 0.0625, -128 * 0.0625], rtol=0, atol=0)
+    y.sum().backward()
+    # d y / d s: round(x/s) - x/s inside the range, the clipped code outside; d s / d log2 s = s ln 2
+    dyds = (2 - 1.6) + (0 - 0.48) + 127 + (-128)
+    assert fq.log2_scale.grad.item() == pytest.approx(dyds * 0.0625 * math.log(2), rel=1e-5)
+
+
+def _best_exponent(x: torch.Tensor) -> int:
+    """Brute force with torch's own fake quantizer: the 2^k (int8 symmetric) with the least squared error."""
+    errs = {}
+    for k in range(-8, 3):
+        q = torch.fake_quantize_per_tensor_affine(x, 2.0**k, 0, -128, 127)
+        errs[k] = float((q - x).pow(2).sum())
+    return min(errs, key=errs.get)
+
+
+def test_learned_pow2_scale_moves_to_the_exponent_the_loss_wants_and_stays_pow2():
+    g = torch.Generator().manual_seed(0)
+    x = (torch.rand(4096, generator=g) * 2 - 1) * 20.0  # uniform on [-20, 20]
+    fq = _calibrated(_fq(), 3.0)  # calibrated on a too-small range: 3 / 127.5 -> 2^-5, clips most of x
+    assert fq.scale.item() == 2.0**-5
+    opt = torch.optim.Adam([fq.log2_scale], lr=0.05)
+    for _ in range(150):
+        loss = (fq(x) - x).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        s = fq.scale.item()
+        assert math.frexp(s)[0] == 0.5  # an exact power of two at every step
+    assert fq.scale.item() == 2.0 ** _best_exponent(x) == 0.25
+    assert learned_record(fq) == {"quantizers": 1, "changed": 1, "log2_change": [3.0]}
+    assert fq.calculate_qparams()[0].item() == 0.25  # what convert_pt2e and the bias scales read
+
+
+def test_non_pow2_learned_scale_is_continuous():
+    fq = _calibrated(_fq(pow2=False), 7.5)
+    assert fq.scale.item() == pytest.approx(7.5 / 127.5, rel=1e-6)
+    with torch.no_grad():
+        fq.log2_scale.add_(0.3)
+    fq(torch.zeros(3))
+    assert fq.scale.item() == pytest.approx(7.5 / 127.5 * 2**0.3, rel=1e-6)
+
+
+def test_frozen_learned_scale_keeps_its_grid_and_passes_zero_gradient():
+    fq = _calibrated(_fq(), 7.5)
+    fq.disable_observer()  # what freeze_observers does
+    with torch.no_grad():
+        fq.log2_scale.fill_(3.0)  # the parameter may drift (optimiser momentum); the grid does not
+    x = torch.tensor([0.1, 9.0])
+    y = fq(x)
+    y.sum().backward()
+    assert fq.scale.item() == 0.0625 and fq.log2_scale.grad.item() == 0.0
+    np.testing.assert_allclose(y.detach().numpy(), [0.125, 127 * 0.0625])
+
+
+def test_optimizer_gives_scales_their_own_group_and_the_schedule_scales_it():
+    model = torch.nn.Sequential(torch.nn.Linear(3, 2))
+    fq = _fq()
+    model.add_module("act_fq", fq)
+    opt = make_optimizer(model, "adamw", 1e-5, weight_decay=0.1, lr_ratios={SCALE_PARAM: 1000.0})
+    groups = [(len(g["params"]), g["weight_decay"], g.get("lr_ratio", 1.0), g["lr"]) for g in opt.param_groups]
+    assert groups == [(1, 0.1, 1.0, 1e-5), (1, 0.0, 1.0, 1e-5), (1, 0.0, 1000.0, pytest.approx(1e-2))]
+    assert opt.param_groups[2]["params"][0] is fq.log2_scale
