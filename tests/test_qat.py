@@ -424,6 +424,9 @@ def test_qat_settings_refuse_batchnorm_freezing_and_recipes_parse():
 
     with pytest.raises(ValidationError, match="folds BatchNorm"):
         QatSettings(freeze_bn_after_images=0)
+    with pytest.raises(ValidationError, match="learn_scales is off"):
+        QatSettings(scale_lr=1e-3)
+    assert QatSettings(scale_lr=1e-3, scheme={"learn_scales": "activations"}).scale_lr == 1e-3
     for name, weights, pow2 in [("qat-int8", "per_channel", False), ("qat-int8-per-tensor", "per_tensor", False),
                                 ("qat-int8-pow2", "per_tensor", True)]:  # fmt: skip
         recipe = load_recipe(RECIPES / f"{name}.yaml")
@@ -436,8 +439,8 @@ def test_qat_settings_refuse_batchnorm_freezing_and_recipes_parse():
 
 
 def test_qat_under_torchrun_two_gloo_ranks_end_with_identical_weights(tiny_checkpoint, tmp_path):
-    """`torchrun --nproc_per_node 2 -m murso_edge.cli.main quantize` with a qat (weight averaging and the margin
-    term on) and a finetune stage: both ranks train (DistributedDataParallel over gloo, each its own shard), gather
+    """`torchrun --nproc_per_node 2 -m murso_edge.cli.main quantize` with a qat (learned scales, weight averaging
+    and the margin term on) and a finetune stage: both ranks train (DistributedDataParallel over gloo, each its own shard), gather
     their weight checksums, and agree; rank
     0 alone writes the output (one report, the QAT artifact, no scratch left by rank 1)."""
     import json
@@ -464,7 +467,7 @@ def test_qat_under_torchrun_two_gloo_ranks_end_with_identical_weights(tiny_check
             {
                 "kind": "qat",
                 "name": "qat",
-                "scheme": {"weights": "per_tensor"},
+                "scheme": {"weights": "per_tensor", "learn_scales": "activations"},
                 **train,
                 "freeze_observers_after_images": 8,
                 "average": {"start_images": 8},
@@ -489,6 +492,7 @@ def test_qat_under_torchrun_two_gloo_ranks_end_with_identical_weights(tiny_check
         sums = d["rank_weight_sha256"]
         assert len(sums) == 2 and sums[0] == sums[1], kind
         assert stages[kind]["details"]["images"] == 16  # 2 steps of 2 ranks x 4 images
+    assert stages["qat"]["details"]["learned_scales"]["quantizers"] > 0  # in the checksums: log2 scales are weights
     # weights averaged on every rank alike: the state after step 1 (8 images) and the final one
     assert stages["qat"]["details"]["average"] == {"method": "ema", "from_images": 8, "averaged_states": 2,
                                                    "decay": 0.98}  # fmt: skip

@@ -60,6 +60,8 @@ class QatSettings(FitSettings, StageSettings):
                 "so there are no BatchNorm statistics to freeze"
             )
         check_end_state(self)
+        if "scale_lr" in self.model_fields_set and self.scheme.learn_scales == "off":
+            raise ValueError("scale_lr is set but scheme.learn_scales is off: set scheme.learn_scales: activations")
         a, f = self.average, self.freeze_observers_after_images
         if a is not None and (f is None or a.start_images < f):
             where = "needs freeze_observers_after_images" if f is None else (
