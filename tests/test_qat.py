@@ -441,7 +441,8 @@ def test_qat_settings_refuse_batchnorm_freezing_and_recipes_parse():
 def test_qat_under_torchrun_two_gloo_ranks_end_with_identical_weights(tiny_checkpoint, tmp_path):
     """`torchrun --nproc_per_node 2 -m murso_edge.cli.main quantize` with a qat (learned scales, weight averaging
     and the margin term on) and a finetune stage: both ranks train (DistributedDataParallel over gloo, each its own
-    shard), gather their weight checksums, and agree; rank 0 alone writes the output (one report, the QAT artifact, no scratch left by rank 1)."""
+    shard), gather their weight checksums, and agree; rank 0 alone writes the output (one report, the QAT
+    artifact, no scratch left by rank 1)."""
     import json
     import socket
     import subprocess
