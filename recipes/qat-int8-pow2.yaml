@@ -3,7 +3,8 @@
 # least squared quantization error (pow2_rounding: mse, Vitis AI's rule): for weights on the weights, for
 # activations on the calibration images. PTQ twins: onnxruntime's calibrated scales rounded that way, with
 # percentile calibration, with and without bias correction (the best of recipes/ptq-sweep-accelerators.yaml);
-# the QAT candidate trains with 2^k scales from the start.
+# the QAT candidate trains with 2^k scales from the start, its activation scales learned in log2 from the calibrated
+# ones (learn_scales: activations, scale_lr 1e-2; docs/qat.md "pow2: activation scales learned in log2").
 # Float fine-tuning control with the same images and settings: recipes/finetune-control.yaml
 #   murso-edge quantize --recipe recipes/qat-int8-pow2.yaml
 #   python -m murso_edge.qat.check out/qat-int8-pow2/model_qat-pow2.onnx     # all_pow2, weight_scales_scalar, float_layers
@@ -26,7 +27,7 @@ stages:
     pow2_rounding: mse
   - kind: qat
     name: qat-pow2
-    scheme: {weights: per_tensor, activations: int8, pow2: true, pow2_rounding: mse}
+    scheme: {weights: per_tensor, activations: int8, pow2: true, pow2_rounding: mse, learn_scales: activations}
     images: 4800                      # fine-tuning images (on-the-fly synthetic, seed 20); ~17-20 img/s on 2 cores
     batch_size: 16
     optim: {name: adamw, lr: 1.0e-5, schedule: cosine, grad_clip: 5.0}
