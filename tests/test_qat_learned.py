@@ -70,7 +70,9 @@ def test_learned_pow2_scale_moves_to_the_exponent_the_loss_wants_and_stays_pow2(
         s = fq.scale.item()
         assert math.frexp(s)[0] == 0.5  # an exact power of two at every step
     assert fq.scale.item() == 2.0 ** _best_exponent(x) == 0.25
-    assert learned_record(fq) == {"quantizers": 1, "changed": 1, "log2_change": [3.0]}
+    assert learned_record(fq) == {
+        "quantizers": 1, "changed": 1, "weight_quantizers": 0, "weights_changed": 0, "log2_change": [3.0]
+    }  # fmt: skip
     assert fq.calculate_qparams()[0].item() == 0.25  # what convert_pt2e and the bias scales read
 
 
@@ -103,3 +105,26 @@ def test_optimizer_gives_scales_their_own_group_and_the_schedule_scales_it():
     groups = [(len(g["params"]), g["weight_decay"], g.get("lr_ratio", 1.0), g["lr"]) for g in opt.param_groups]
     assert groups == [(1, 0.1, 1.0, 1e-5), (1, 0.0, 1.0, 1e-5), (1, 0.0, 1000.0, pytest.approx(1e-2))]
     assert opt.param_groups[2]["params"][0] is fq.log2_scale
+
+
+def test_learn_all_scales_learns_per_tensor_weight_scales_too():
+    from pydantic import ValidationError
+
+    from murso_edge.model import MobileURSONet
+    from murso_edge.qat.observers import WeightObserver
+    from murso_edge.qat.prepare import calibrate, prepare_qat_model
+
+    with pytest.raises(ValidationError, match="needs per_tensor weights"):
+        QatScheme(learn_scales="all")
+    torch.manual_seed(0)
+    scheme = QatScheme(weights="per_tensor", activations="int8", pow2=True, pow2_rounding="mse", learn_scales="all")
+    prepared, _ = prepare_qat_model(MobileURSONet(bins=4, position_encoding="uv_logz").eval(), scheme, (40, 64))
+    calibrate(prepared, [np.random.default_rng(0).standard_normal((4, 3, 40, 64)).astype(np.float32)])
+    fqs = [m for m in prepared.modules() if isinstance(m, LearnedScaleFakeQuantize)]
+    weights = [m for m in fqs if isinstance(m.activation_post_process, WeightObserver)]
+    assert len(weights) == 54 and len(fqs) > len(weights)  # 52 convs + 2 Gemms, and the activations
+    for m in weights:  # each starts from its observer's mse exponent of the weights, an exact power of two
+        assert m.learning.item() == 1 and math.frexp(m.scale.item())[0] == 0.5
+        assert m.scale.item() == m.activation_post_process.calculate_qparams()[0].item()
+    rec = learned_record(prepared)
+    assert rec["weight_quantizers"] == 54 and rec["changed"] == 0

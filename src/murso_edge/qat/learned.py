@@ -32,11 +32,17 @@ import torch
 from torch import nn
 from torchao.quantization.pt2e import FakeQuantize
 
+from murso_edge.qat.observers import WeightObserver
+
 SCALE_PARAM = "log2_scale"  # parameter name suffix the optimiser puts in its own group (``scale_lr``)
 
 
 class LearnedScaleFakeQuantize(FakeQuantize):
-    """Per-tensor fake quantization whose scale is learned in log2 (optionally rounded to a power of two)."""
+    """Per-tensor fake quantization whose scale is learned in log2 (optionally rounded to a power of two).
+
+    Used for activations (``learn_scales: activations``) and, with ``all``, for per-tensor weights: a weight
+    quantizer starts from its observer's scale of the weights seen in calibration (``mse`` exponent for pow2)
+    and from then on keeps its learned scale while the weights move."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -109,8 +115,11 @@ def learned_record(model: nn.Module) -> dict[str, object] | None:
     if not mods:
         return None
     steps = [float(torch.log2(m.scale.double() / m.start_scale.double()).reshape(-1)[0]) for m in mods]
+    weight = [isinstance(m.activation_post_process, WeightObserver) for m in mods]
     return {
         "quantizers": len(mods),
         "changed": sum(abs(d) > 1e-6 for d in steps),
+        "weight_quantizers": sum(weight),
+        "weights_changed": sum(abs(d) > 1e-6 for d, w in zip(steps, weight, strict=True) if w),
         "log2_change": [round(d, 4) for d in steps],
     }

@@ -51,7 +51,7 @@ PASS_OPS = {aten.flatten.using_ints, aten.view.default, aten.reshape.default, at
 def activation_spec(scheme: QatScheme) -> QuantizationSpec:
     qmin, qmax = scheme.act_range
     sym = scheme.activations == "int8"
-    fq = LearnedScaleFakeQuantize if scheme.learn_scales == "activations" else FakeQuantize
+    fq = LearnedScaleFakeQuantize if scheme.learn_scales in ("activations", "all") else FakeQuantize
     ctr = fq.with_args(
         observer=partial(ActivationObserver, pow2=scheme.pow2, pow2_rounding=scheme.pow2_rounding),
         quant_min=qmin,
@@ -73,7 +73,8 @@ def weight_spec(scheme: QatScheme) -> QuantizationSpec:
     qscheme = torch.per_channel_symmetric if per_channel else torch.per_tensor_symmetric
     obs = PerChannelWeightObserver if per_channel else WeightObserver
     kwargs = {"ch_axis": 0} if per_channel else {}
-    ctr = FakeQuantize.with_args(
+    fq = LearnedScaleFakeQuantize if scheme.learn_scales == "all" else FakeQuantize
+    ctr = fq.with_args(
         observer=partial(obs, pow2=scheme.pow2, pow2_rounding=scheme.pow2_rounding),
         quant_min=-127,
         quant_max=127,

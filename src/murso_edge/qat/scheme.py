@@ -30,14 +30,16 @@ class QatScheme(BaseModel):
     pow2_rounding: Pow2Rounding = "up"
     keep_float: list[str] = []
     float_head_outputs: bool = True  # the Gemms' outputs (the pose itself) stay float, as in the PTQ artifact
-    # activations: every activation scale learned in log2 from its calibrated value (qat/learned.py, TQT);
-    # off: the observers' ranges (moving average), as before
-    learn_scales: Literal["off", "activations"] = "off"
+    # activations: every activation scale learned in log2 from its calibrated value (qat/learned.py, TQT); all:
+    # the per-tensor weight scales too (from the weights' own scale); off: the observers' ranges (moving average)
+    learn_scales: Literal["off", "activations", "all"] = "off"
 
     @model_validator(mode="after")
     def _check(self) -> QatScheme:
         if self.pow2 and self.weights != "per_tensor":
             raise ValueError("pow2 scales need per_tensor weights (one shift per layer)")
+        if self.learn_scales == "all" and self.weights != "per_tensor":
+            raise ValueError("learn_scales: all learns one scale per weight tensor: it needs per_tensor weights")
         if self.pow2_rounding != "up" and not self.pow2:
             raise ValueError("pow2_rounding is set but pow2 is not: set pow2: true")
         return self
