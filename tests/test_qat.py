@@ -390,11 +390,12 @@ def test_qat_stage_writes_a_candidate_with_torch_parity(tiny_checkpoint, tmp_pat
     cfg = QatSettings.model_validate(
         {
             "name": "qat-pow2",
-            "scheme": {"weights": "per_tensor", "activations": "int8", "pow2": True},
+            "scheme": {"weights": "per_tensor", "activations": "int8", "pow2": True, "learn_scales": "activations"},
             "images": 16,
             "batch_size": 8,
             "freeze_observers_after_images": 8,
             "keep_best": {"every_images": 400, "val_images": 24},
+            "exponent_search": {"images": 8},
         }
     )
     before = {k: v.clone() for k, v in model.state_dict().items()}
@@ -405,6 +406,9 @@ def test_qat_stage_writes_a_candidate_with_torch_parity(tiny_checkpoint, tmp_pat
     assert cand.path == tmp_path / "model_qat-pow2.onnx" and cand.precision == "int8"
     assert out.details["images"] == 16 and out.details["observers_frozen_at"] == 8
     assert out.details["artifact"]["all_pow2"] and out.details["artifact"]["float_layers"] == []
+    es = out.details["exponent_search"]  # every learned activation exponent tried one step either side
+    assert es["quantizers"] == out.details["learned_scales"]["quantizers"] > 0 and es["images"] == 8
+    assert es["evaluations"] >= 1 + 2 * es["quantizers"] and es["loss_after"] <= es["loss_before"]
     onnx_esa = ev_onnx(cand.path, "")["esa"]
     assert abs(onnx_esa - cand.torch_metrics["esa"]) <= 0.005 * cand.torch_metrics["esa"]
     # keep_best: scored before fine-tuning (0 images) and at the end; the artifact is the best state on validation
@@ -426,6 +430,8 @@ def test_qat_settings_refuse_batchnorm_freezing_and_recipes_parse():
         QatSettings(freeze_bn_after_images=0)
     with pytest.raises(ValidationError, match="learn_scales is off"):
         QatSettings(scale_lr=1e-3)
+    with pytest.raises(ValidationError, match="exponent_search: needs scheme.pow2"):
+        QatSettings(exponent_search={}, scheme={"learn_scales": "activations"})
     assert QatSettings(scale_lr=1e-3, scheme={"learn_scales": "activations"}).scale_lr == 1e-3
     for name, weights, pow2 in [("qat-int8", "per_channel", False), ("qat-int8-per-tensor", "per_tensor", False),
                                 ("qat-int8-pow2", "per_tensor", True)]:  # fmt: skip

@@ -128,3 +128,26 @@ def test_learn_all_scales_learns_per_tensor_weight_scales_too():
         assert m.scale.item() == m.activation_post_process.calculate_qparams()[0].item()
     rec = learned_record(prepared)
     assert rec["weight_quantizers"] == 54 and rec["changed"] == 0
+
+
+def test_exponent_search_walks_to_the_brute_force_exponent_of_the_loss():
+    from murso_edge.qat.exponent_search import ExponentSearch, search_exponents
+
+    g = torch.Generator().manual_seed(1)
+    x = (torch.rand(2048, generator=g) * 2 - 1) * 20.0
+    fq = _calibrated(_fq(), 3.0)  # starts at 2^-5: far too fine for [-20, 20]
+    model = torch.nn.Sequential(fq)
+    batches = [x[:1024].numpy(), x[1024:].numpy()]
+
+    def loss(out, i):  # squared error against the unquantized values of batch i
+        return float((out - torch.from_numpy(batches[i])).pow(2).mean())
+
+    one = search_exponents(model, batches, loss, ExponentSearch(sweeps=1))
+    assert one["log2_change"] == [1] and fq.scale.item() == 2.0**-4  # one sweep: one step at most
+    rec = search_exponents(model, batches, loss, ExponentSearch(sweeps=5))
+    assert fq.scale.item() == 2.0 ** _best_exponent(x) == 0.25 and rec["log2_change"] == [2]
+    assert rec["loss_after"] < rec["loss_before"]
+    assert fq.observer_enabled.item() == 1  # observers as they were before the search
+    again = search_exponents(model, batches, loss, ExponentSearch(sweeps=5))  # at the optimum: stays
+    assert again["changed"] == 0 and again["evaluations"] == 3
+    assert again["loss_before"] == again["loss_after"] == rec["loss_after"]

@@ -22,6 +22,7 @@ from pydantic import Field, model_validator
 from murso_edge.export.artifacts import artifact_filename
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
+from murso_edge.qat.exponent_search import ExponentSearch
 from murso_edge.qat.scheme import QatScheme
 from murso_edge.train.engine import DistillSettings, ranks_weight_sha256
 from murso_edge.train.finetune import FinetuneOptim, FitSettings, check_end_state, finetune_model
@@ -51,6 +52,9 @@ class QatSettings(FitSettings, StageSettings):
     # peak learning rate of learned scales (scheme.learn_scales; log2 units, AdamW, same schedule as the weights):
     # a scale needs steps of ~1e-2 in log2 to move at all over a few hundred steps, weights ~1e-5
     scale_lr: float = Field(1e-2, gt=0, le=1)
+    # pow2 + learned scales: choose each activation exponent on the distillation loss before fine-tuning
+    # (qat/exponent_search.py); None: the calibrated (mse) exponents
+    exponent_search: ExponentSearch | None = None
 
     @model_validator(mode="after")
     def _check(self) -> QatSettings:
@@ -60,6 +64,11 @@ class QatSettings(FitSettings, StageSettings):
                 "so there are no BatchNorm statistics to freeze"
             )
         check_end_state(self)
+        if self.exponent_search is not None and (not self.scheme.pow2 or self.scheme.learn_scales == "off"):
+            raise ValueError(
+                "exponent_search: needs scheme.pow2: true and scheme.learn_scales (it moves the exponents of the "
+                "learned power-of-two activation scales)"
+            )
         if "scale_lr" in self.model_fields_set and self.scheme.learn_scales == "off":
             raise ValueError("scale_lr is set but scheme.learn_scales is off: set scheme.learn_scales: activations")
         a, f = self.average, self.freeze_observers_after_images
@@ -86,6 +95,32 @@ def _calibration(ctx: StageContext, cfg: QatSettings):
         yield batch
 
 
+def _search(cfg: QatSettings, prepared, model: MobileURSONet, ctx: StageContext) -> dict[str, Any]:
+    """The exponent search on the first ``exponent_search.images`` calibration images, scored by the stage's
+    distillation loss (its defaults when distillation is off) against the float baseline."""
+    from murso_edge.qat.exponent_search import search_exponents
+    from murso_edge.train.losses import distillation_loss
+
+    images = np.concatenate(list(_calibration(ctx, cfg)))
+    if cfg.exponent_search.images is not None:
+        images = images[: cfg.exponent_search.images]
+    batches = [images[i : i + 64] for i in range(0, len(images), 64)]
+    teacher = ctx.baseline
+    with torch.no_grad():
+        targets = [teacher(torch.from_numpy(np.ascontiguousarray(b, dtype=np.float32))) for b in batches]
+    d = cfg.distill or DistillSettings(pos_weight=10.0)
+
+    def loss(out, i: int) -> float:
+        t_pos, t_ori = targets[i]
+        return float(distillation_loss(out[0], out[1], t_pos, t_ori, model.config, teacher.config,
+                                       d.temperature, d.ori_weight, d.pos_weight, d.pos_loss))  # fmt: skip
+
+    t0 = time.time()
+    record = search_exponents(prepared, batches, loss, cfg.exponent_search)
+    record["wall_s"] = round(time.time() - t0, 1)
+    return record
+
+
 def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tuple[Any, dict[str, Any]]:
     # torchao is imported here, not at module level: parsing a recipe must not pay for (or print warnings of) it
     from murso_edge.qat.learned import SCALE_PARAM, learned_record
@@ -106,6 +141,7 @@ def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tupl
     t0 = time.time()
     prepared, quantizer = prepare_qat_model(model, cfg.scheme, (ctx.pre.input_height, ctx.pre.input_width))
     n_cal = calibrate(prepared, _calibration(ctx, cfg), cfg.observer_ema)
+    search = _search(cfg, prepared, model, ctx) if cfg.exponent_search is not None else None
     t_cal = time.time() - t0
     callbacks = []
     if cfg.freeze_observers_after_images is not None:
@@ -138,6 +174,7 @@ def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tupl
         "batch_size": cfg.batch_size,
         "distill": cfg.distill is not None,
         "learned_scales": learned_record(prepared),
+        "exponent_search": search,
         "observers_frozen_at": next((c.frozen_at for c in callbacks if c.frozen_at is not None), None),
         "threads": torch.get_num_threads(),
         "calibration_s": round(t_cal, 1),
