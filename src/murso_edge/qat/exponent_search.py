@@ -10,6 +10,10 @@ the lowest distillation loss against the float model on the calibration images (
 weights), and go on from there (coordinate descent, like the per-layer searches of AdaRound / AdaQuant, on a
 discrete set). Fine-tuning then starts from the searched grid.
 
+Measured on the reference model (docs/qat.md): on 256 calibration images the search lowered the distillation
+loss by 3.2 %, and the artifact scored +1.088 % on 2000 val images against +0.328 % without it, so no shipped
+recipe uses it; it stays for users with other models and larger calibration sets.
+
 The search reads and writes the scales of :class:`LearnedScaleFakeQuantize` modules (``learn_scales`` on), with
 every observer paused, so nothing else of the prepared model changes.
 """
@@ -30,7 +34,7 @@ class ExponentSearch(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     images: int | None = Field(256, ge=1)  # the first N calibration images (None: all of them)
-    offsets: list[int] = [-1, 1]  # exponent steps tried around the current one
+    offsets: list[int] = Field([-1, 1], min_length=1)  # exponent steps tried around the current one
     sweeps: int = Field(1, ge=1, le=5)  # passes over all quantizers
 
 

@@ -47,7 +47,7 @@ class LearnedScaleFakeQuantize(FakeQuantize):
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         if self.is_per_channel:
-            raise ValueError("learned scales are per-tensor (activations)")
+            raise ValueError("learned scales are per-tensor: one log2 scale per quantized tensor")
         self.log2_scale = nn.Parameter(torch.zeros(()))
         self.register_buffer("learning", torch.tensor([0], dtype=torch.uint8))
         self.register_buffer("start_scale", torch.ones(1))  # the calibrated scale learning started from

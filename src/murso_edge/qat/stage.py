@@ -95,13 +95,15 @@ def _calibration(ctx: StageContext, cfg: QatSettings):
         yield batch
 
 
-def _search(cfg: QatSettings, prepared, model: MobileURSONet, ctx: StageContext) -> dict[str, Any]:
+def _search(
+    cfg: QatSettings, prepared, model: MobileURSONet, ctx: StageContext, calibration: list[np.ndarray]
+) -> dict[str, Any]:
     """The exponent search on the first ``exponent_search.images`` calibration images, scored by the stage's
     distillation loss (its defaults when distillation is off) against the float baseline."""
     from murso_edge.qat.exponent_search import search_exponents
     from murso_edge.train.losses import distillation_loss
 
-    images = np.concatenate(list(_calibration(ctx, cfg)))
+    images = np.concatenate(calibration)
     if cfg.exponent_search.images is not None:
         images = images[: cfg.exponent_search.images]
     batches = [images[i : i + 64] for i in range(0, len(images), 64)]
@@ -140,9 +142,10 @@ def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tupl
     np.random.seed(ctx.seed)
     t0 = time.time()
     prepared, quantizer = prepare_qat_model(model, cfg.scheme, (ctx.pre.input_height, ctx.pre.input_width))
-    n_cal = calibrate(prepared, _calibration(ctx, cfg), cfg.observer_ema)
-    search = _search(cfg, prepared, model, ctx) if cfg.exponent_search is not None else None
+    cal = list(_calibration(ctx, cfg))  # read once: the exponent search scores on the same images
+    n_cal = calibrate(prepared, cal, cfg.observer_ema)
     t_cal = time.time() - t0
+    search = _search(cfg, prepared, model, ctx, cal) if cfg.exponent_search is not None else None  # own wall_s
     callbacks = []
     if cfg.freeze_observers_after_images is not None:
         callbacks.append(FreezeObservers(cfg.freeze_observers_after_images))
