@@ -173,6 +173,23 @@ def test_pow2_mse_rule_picks_the_power_of_two_with_least_error():
     assert 2.0 ** best_offset(x, 5.0 / 127, 0, -127, 127) * up == best
 
 
+def test_frozen_pow2_weight_scale_does_not_follow_weights_trained_after_the_freeze():
+    """Observers freeze mid-run and the weights keep training in place (the optimiser's ``add_``): the converted
+    graph must quantize with the exponent the training forward used from the freeze on, not one chosen on the
+    later weights (the mse rule once read an alias of the parameter: torch and onnxruntime then differed by 1.2 %
+    ESA in position after fine-tuning at lr 1e-4)."""
+    x = _outlier_data()
+    best = _brute_force_pow2(x)
+    w = torch.nn.Parameter(torch.from_numpy(x.copy()))
+    w_obs = WeightObserver(quant_min=-127, quant_max=127, dtype=torch.int8, qscheme=torch.per_tensor_symmetric,
+                           pow2=True, pow2_rounding="mse")  # fmt: skip
+    w_obs(w)  # the last forward before the freeze
+    with torch.no_grad():
+        w.mul_(8.0).clamp_(-5.0, 5.0)  # steps after the freeze: the brute-force best of these weights is another
+    assert _brute_force_pow2(w.detach().numpy()) != best
+    assert w_obs.calculate_qparams()[0].item() == best
+
+
 SCHEMES = {
     "per_channel": QatScheme(weights="per_channel", keep_float=["features.0.0"]),
     "per_tensor": QatScheme(weights="per_tensor"),

@@ -159,7 +159,10 @@ class WeightObserver(MovingAverageMinMaxObserver):
 
     def forward(self, x_orig: torch.Tensor) -> torch.Tensor:
         if self.pow2 and self.pow2_rounding == "mse":
-            self.last = x_orig.detach().to(self.min_val.dtype)
+            # a copy: ``detach()`` shares the parameter's storage, and the optimiser updates it in place, so an
+            # alias would let a frozen observer's exponent follow the weights trained after the freeze, and the
+            # converted graph would quantize with an exponent the training forward never used
+            self.last = x_orig.detach().to(self.min_val.dtype, copy=True)
         return super().forward(x_orig)
 
     @torch.jit.export
