@@ -132,6 +132,8 @@ def test_report_v2_structure_and_figures(stages_run):
             (c["metrics"]["esa"] - rep["baseline"]["esa"]) / rep["baseline"]["esa"]
         )
         assert c["metrics"]["n_images"] == 8
+        se = c["degradation"]["esa_rel_se"]  # paired, from the 8 per-image scores
+        assert isinstance(se, float) and 0 <= se < 1
     fin = rep["candidates"]["int8_pt"]
     for k in ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images"):
         assert rep[k] == fin["metrics"][k]

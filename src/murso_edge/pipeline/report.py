@@ -14,6 +14,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from murso_edge.export.artifacts import REPORT_JSON, REPORT_MD
 
 REPORT_FORMAT = "murso-edge-report"
@@ -31,13 +33,44 @@ def metrics_of(res: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def degradation(m: dict[str, Any], base: dict[str, Any]) -> dict[str, float]:
-    return {
+def degradation(
+    m: dict[str, Any],
+    base: dict[str, Any],
+    scores: np.ndarray | None = None,
+    base_scores: np.ndarray | None = None,
+) -> dict[str, float]:
+    """Degradation of ``m`` against ``base``; with both models' per-image scores on the same images, also
+    ``esa_rel_se``, the standard error of ``esa_rel`` as an estimate for other images of the same kind."""
+    out = {
         "esa_rel": (m["esa"] - base["esa"]) / base["esa"],
         "esa_abs": m["esa"] - base["esa"],
         "e_q_deg_abs": m["e_q_deg"] - base["e_q_deg"],
         "e_t_rel_abs": m["e_t_rel"] - base["e_t_rel"],
     }
+    se = paired_se_rel(scores, base_scores) if scores is not None and base_scores is not None else None
+    if se is not None:
+        out["esa_rel_se"] = se
+    return out
+
+
+def paired_se_rel(scores: np.ndarray, base_scores: np.ndarray) -> float | None:
+    """Standard error of the relative ESA degradation from per-image scores of two models on the same images.
+
+    Why: on this task a few percent of images have a bimodal orientation, and a small change flips one of them
+    by up to pi, so the degradation over 2000 images moves by about +/-1 % between image sets (docs/qat.md, eight
+    sets of 2000: this estimate from one set, 1.16 %, against 1.19 % measured across sets for the pow2 artifact).
+    A budget of 1 % judged on one set must be read with it. Paired: the per-image differences, so what both models
+    get wrong alike cancels. None when it cannot be estimated (fewer than two images, a non-positive baseline)."""
+    s, b = np.asarray(scores, np.float64), np.asarray(base_scores, np.float64)
+    if s.shape != b.shape or s.ndim != 1 or len(s) < 2 or not b.mean() > 0:
+        return None
+    d = s - b
+    return float(d.std(ddof=1) / math.sqrt(len(d)) / b.mean())
+
+
+def _pct_se(d: dict[str, Any]) -> str:
+    se = d.get("esa_rel_se")
+    return f"{100 * d['esa_rel']:+.3f} %" + (f" +/- {100 * se:.2f}" if isinstance(se, float) else "")
 
 
 def _row(name: str, m: dict[str, Any], extra: str = "") -> str:
@@ -83,8 +116,7 @@ def render_markdown(r: dict[str, Any]) -> str:
             _row(
                 f"`{c['name']}`" + (" (final)" if c["name"] == r["final"] else ""),
                 c["metrics"],
-                f" {100 * c['degradation']['esa_rel']:+.3f} % | {c['param_bytes']:,} | {c['bytes']:,} "
-                f"| {c['latency_ms']:.2f} |",
+                f" {_pct_se(c['degradation'])} | {c['param_bytes']:,} | {c['bytes']:,} | {c['latency_ms']:.2f} |",
             ).replace(f"| `{c['name']}`", f"| `{c['name']}` | {c['precision']}", 1)
         )
     parity = [c for c in r["candidates"].values() if "parity_esa_rel" in c]
@@ -101,8 +133,13 @@ def render_markdown(r: dict[str, Any]) -> str:
     d = r["degradation"]
     lines += [
         "",
-        f"**Final candidate `{r['final']}`: ESA {r['esa']:.5f}, degradation {100 * d['esa_rel']:+.3f} % relative "
-        f"({d['esa_abs']:+.5f} absolute)**; e_q {d['e_q_deg_abs']:+.3f} deg, e_t {d['e_t_rel_abs']:+.5f}.",
+        f"**Final candidate `{r['final']}`: ESA {r['esa']:.5f}, degradation {_pct_se(d)} relative "
+        f"({d['esa_abs']:+.5f} absolute)**; e_q {d['e_q_deg_abs']:+.3f} deg, e_t {d['e_t_rel_abs']:+.5f}."
+        + (
+            " (+/-: standard error over images; other images of the same kind may differ by that much.)"
+            if "esa_rel_se" in d
+            else ""
+        ),
         "",
         "Files: " + ", ".join(f"`{n}` sha256 `{f['sha256'][:16]}...`" for n, f in r["files"].items()),
         "",

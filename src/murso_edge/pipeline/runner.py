@@ -117,16 +117,21 @@ def _run_in(
 ) -> dict[str, Any]:
     pre, bs = meta.preprocessing, recipe.eval.batch_size
 
+    scores: dict[str, np.ndarray] = {}  # per-image scores of the baseline and of each artifact file, for the SE
+
     def evaluate_torch(m: torch.nn.Module, label: str) -> dict[str, Any]:
         res, _ = evaluate_predictor(torch_predictor(m), eval_data, pre, bs, progress=f"evaluate {label}")
         return metrics_of(res)
 
     def evaluate_onnx(path: Path, label: str) -> dict[str, Any]:
         res, _ = evaluate_predictor(OrtPosePredictor(path), eval_data, pre, bs, progress=f"evaluate {label}")
+        scores[str(path)] = np.asarray(res["per_image"]["score"], np.float64)
         return metrics_of(res)
 
     baseline_model = model
-    baseline = evaluate_torch(model, "float")
+    res, _ = evaluate_predictor(torch_predictor(model), eval_data, pre, bs, progress="evaluate float")
+    baseline = metrics_of(res)
+    base_scores = np.asarray(res["per_image"]["score"], np.float64)
     ctx = StageContext(
         meta=meta,
         seed=recipe.seed,
@@ -197,7 +202,7 @@ def _run_in(
             **file_record(c.path),
             "param_bytes": initializer_bytes(proto),
             "metrics": m,
-            "degradation": degradation(m, baseline),
+            "degradation": degradation(m, baseline, scores.get(str(c.path)), base_scores),
             "latency_ms": timings[c.name]["median_ms"],
             "scheme": c.scheme,
         }
