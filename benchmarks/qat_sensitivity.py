@@ -54,10 +54,10 @@ def main() -> int:
     xs = [torch.from_numpy(np.stack([to_input(val[i].image, ctx.pre) for i in range(s, min(s + 32, a.n))]))
           for s in range(0, a.n, 32)]  # fmt: skip
     mods = dict(prep.named_modules())
-    source = {}  # fake quantizer -> (op of its input, name of its input): weights come from get_attr nodes
+    source = {}  # fake quantizer -> (op of its input, name of its input, names of its users); weights: get_attr
     for node in prep.graph.nodes:
         if node.op == "call_module" and isinstance(mods.get(node.target), FakeQuantizeBase):
-            source[node.target] = (node.args[0].op, node.args[0].name)
+            source[node.target] = (node.args[0].op, node.args[0].name, [u.name for u in node.users])
 
     def poses():
         q, p = [], []
@@ -89,9 +89,8 @@ def main() -> int:
     def src(n: str) -> str:
         return source[n][1]
 
-    pool = {n for n in source if not weight(n) and ("pool" in src(n) or src(n).startswith(("view", "flatten")))}
-    pool |= {n for n in source if not weight(n) and any("pool" in u.name for u in
-             next(x for x in prep.graph.nodes if x.target == n).users)}  # fmt: skip
+    # the global pool's input and output (flatten shares the output's quantization)
+    pool = {n for n in source if not weight(n) and ("pool" in src(n) or any("pool" in u for u in source[n][2]))}
     heads = {n for n in source if weight(n) and src(n).startswith(("pos", "ori"))}
     stem = {n for n in source if "features_0_0" in src(n) or src(n) in ("x", "image")}
     print(f"{a.scheme}: {len(source)} quantizers; {a.n} val images; change against the same model in float")

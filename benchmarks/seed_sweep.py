@@ -39,9 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from flip_split import split  # noqa: E402
 
 
-def render(reference: Path, seed: int, n: int):
+def render(meta, seed: int, n: int):
     """Pre-processed inputs and labels of ``n`` synthetic images of ``seed``, in the reference model's format."""
-    _, meta = open_predictor(reference, expect_bins="any")
     ds = open_dataset("synthetic", "test", meta, n, seed)
     samples = [ds[i] for i in range(len(ds))]
     x = np.stack([to_input(s.image, meta.preprocessing) for s in samples])
@@ -92,8 +91,9 @@ def main() -> int:
                     raise UserError(f"--pair {' '.join(p)}: no --model named {name!r}")
         per_seed: dict[int, dict] = {}
         pooled_ref, pooled = 0.0, dict.fromkeys(models, 0.0)
+        _, ref_meta = open_predictor(a.reference, expect_bins="any")
         for seed in a.seeds:
-            x, q, t, pre = render(a.reference, seed, a.n)
+            x, q, t, pre = render(ref_meta, seed, a.n)
             ref = scores(a.reference, x, q, t, pre)
             pooled_ref += ref.sum()
             row = {"float_esa": float(ref.mean()), "models": {}}

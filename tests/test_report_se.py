@@ -30,8 +30,9 @@ def test_paired_se_refuses_what_it_cannot_estimate():
 
 
 def test_paired_se_matches_the_spread_between_image_sets():
-    """A model that flips 1 % of images by pi (either way) and jitters the rest: the SE computed from one set of
-    2000 images agrees with the standard deviation of the degradation over 400 independent sets."""
+    """A model that flips 1 % of images (their score up by 0.8 or down by 0.2) and jitters the rest: the SE
+    computed from one set of 2000 images agrees with the standard deviation of the degradation over 400
+    independent sets."""
     rng = np.random.default_rng(0)
     degs, ses = [], []
     for _ in range(400):

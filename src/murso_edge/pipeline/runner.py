@@ -117,21 +117,21 @@ def _run_in(
 ) -> dict[str, Any]:
     pre, bs = meta.preprocessing, recipe.eval.batch_size
 
-    scores: dict[str, np.ndarray] = {}  # per-image scores of the baseline and of each artifact file, for the SE
+    scores: dict[str, np.ndarray] = {}  # per-image scores of each artifact file, for the degradation's SE
+
+    def score(predict, label: str) -> tuple[dict[str, Any], np.ndarray]:
+        res, _ = evaluate_predictor(predict, eval_data, pre, bs, progress=f"evaluate {label}")
+        return metrics_of(res), np.asarray(res["per_image"]["score"], np.float64)
 
     def evaluate_torch(m: torch.nn.Module, label: str) -> dict[str, Any]:
-        res, _ = evaluate_predictor(torch_predictor(m), eval_data, pre, bs, progress=f"evaluate {label}")
-        return metrics_of(res)
+        return score(torch_predictor(m), label)[0]
 
     def evaluate_onnx(path: Path, label: str) -> dict[str, Any]:
-        res, _ = evaluate_predictor(OrtPosePredictor(path), eval_data, pre, bs, progress=f"evaluate {label}")
-        scores[str(path)] = np.asarray(res["per_image"]["score"], np.float64)
-        return metrics_of(res)
+        metrics, scores[str(path)] = score(OrtPosePredictor(path), label)
+        return metrics
 
     baseline_model = model
-    res, _ = evaluate_predictor(torch_predictor(model), eval_data, pre, bs, progress="evaluate float")
-    baseline = metrics_of(res)
-    base_scores = np.asarray(res["per_image"]["score"], np.float64)
+    baseline, base_scores = score(torch_predictor(model), "float")
     ctx = StageContext(
         meta=meta,
         seed=recipe.seed,
