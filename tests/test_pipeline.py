@@ -222,6 +222,15 @@ def test_final_must_name_a_candidate(tmp_path):
         ({"kind": "qat", "pow2_rounding": "mse"}, "pow2_rounding"),
         ({"kind": "finetune", "device": "tpu"}, "device"),
         *([({"kind": "qat", "device": "cuda"}, "stages.0.device")] if not torch.cuda.is_available() else []),
+        # checked against the loaded model before any stage runs, not when the stage reaches it
+        ({"kind": "ptq", "keep_float": ["stem"]}, "stages.0.ptq.keep_float"),
+        ({"kind": "qat", "scheme": {"keep_float": ["features.99"]}}, "stages.0.qat.scheme.keep_float"),
+        # a schedule point after the run's end, and non-finite numbers
+        ({"kind": "qat", "images": 100, "freeze_observers_after_images": 200}, "freeze_observers_after_images"),
+        ({"kind": "finetune", "images": 100, "optim": {"warmup_images": 500}}, "warmup_images"),
+        ({"kind": "finetune", "optim": {"lr": float("inf")}}, "optim.lr"),
+        ({"kind": "finetune", "images": 16}, "less than one batch (batch_size: 32)"),  # no step would be taken
+        ({"kind": "qat", "scheme": {"learn_scales": "activations"}, "scale_lr": float("nan")}, "scale_lr"),
     ],
 )
 def test_bad_stage_is_one_line_naming_file_and_field(stages_run, tmp_path, stage, needle):

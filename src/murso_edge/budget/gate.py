@@ -26,7 +26,7 @@ Limit = float | int | str | None
 
 
 class Limits(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     esa_rel_max: float | None = None
     esa_abs_max: float | None = None
@@ -46,7 +46,7 @@ class Limits(BaseModel):
 
 
 class Budget(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     description: str = ""
     defaults: Limits = Limits()

@@ -28,7 +28,7 @@ def _targets_dirs() -> list[Path]:
 class Throughput(BaseModel):
     """Effective multiply-accumulates per second of the whole CPU cluster at ``reference_clock_mhz``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     fp32_gmacs: float = Field(gt=0)
     int8_gmacs: float = Field(gt=0)
@@ -37,7 +37,7 @@ class Throughput(BaseModel):
 
 
 class TargetProfile(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     name: str
     description: str = ""

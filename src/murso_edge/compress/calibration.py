@@ -34,7 +34,7 @@ PROGRESS_INTERVAL_S = 10.0
 
 
 class CalibrationSet(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     kind: Literal["synthetic", "speed_list"]
     n: int | None = Field(None, ge=0, le=MAX_CALIBRATION_IMAGES)  # synthetic: number of images

@@ -14,7 +14,7 @@ REFERENCE_MODEL = "models/reference-8bins.pt"
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class ModelRef(_Strict):

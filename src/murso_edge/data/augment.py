@@ -17,7 +17,7 @@ from murso_edge.data.geometry import Camera, quat_multiply
 class AugmentSpec(BaseModel):
     """Probabilities and ranges of the training augmentations (the paper's values by default)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
     rotate_probability: float = Field(0.5, ge=0, le=1)
     rotate_max_deg: float = Field(25.0, ge=0, le=180)

@@ -35,7 +35,7 @@ PANEL_CELLS = (6, 8)  # grid lines across x and y of the panel's top face
 class SceneSpec(BaseModel):
     """Pose and appearance distribution of a synthetic split (recipes and split definitions set these fields)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
     distance_min: float = 3.0
     distance_max: float = 40.0

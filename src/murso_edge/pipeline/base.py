@@ -26,7 +26,7 @@ from murso_edge.model.ursonet import MobileURSONet
 class StageSettings(BaseModel):
     """Base of every stage's config: unknown fields are errors, ``name`` labels the stage in the report."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     name: str | None = None
 

@@ -35,7 +35,7 @@ RECIPE_VERSION = 2
 
 
 class Recipe(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     format_version: Literal[2] = 2
     name: str = "int8"

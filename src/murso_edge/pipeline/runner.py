@@ -37,6 +37,7 @@ from murso_edge.io import staged_dir
 from murso_edge.model.checkpoint import load_checkpoint
 from murso_edge.model.ursonet import MobileURSONet, count_parameters
 from murso_edge.pipeline.base import Candidate, StageContext
+from murso_edge.pipeline.preflight import check_recipe_against
 from murso_edge.pipeline.recipe import Recipe, input_paths
 from murso_edge.pipeline.registry import FOLLOWER_SKIPS, stage_function
 from murso_edge.pipeline.report import REPORT_FORMAT, REPORT_VERSION, degradation, metrics_of, write_reports
@@ -64,16 +65,13 @@ def run_recipe(recipe: Recipe, recipe_path: Path | str | None = None) -> dict[st
     Under ``torchrun --nproc_per_node N`` rank 0 does all of that; the other ranks (which return None) follow the
     stages only to take part in the training ones (``finetune``, ``qat``) with DistributedDataParallel, each
     rendering its own shard of every global batch."""
-    for i, s in enumerate(recipe.stages):  # fail before hours of work, not at the stage
-        if getattr(s, "device", "cpu") == "cuda" and not torch.cuda.is_available():
-            where = f"{recipe_path}: " if recipe_path else ""
-            raise UserError(f"{where}field 'stages.{i}.device': cuda was asked for but torch sees no CUDA device")
     gpu = torch.cuda.is_available() and any(getattr(s, "device", "cpu") != "cpu" for s in recipe.stages)
     rank, size = join_process_group(cuda=gpu)
     torch.manual_seed(recipe.seed)
     np.random.seed(recipe.seed)
     cal_set = load_calibration(recipe.calibration) if recipe.calibration else None
     model, meta = load_checkpoint(recipe.model.path, recipe.model.bins)
+    check_recipe_against(recipe, model, recipe_path)  # fail before hours of work, not at the stage
     eval_data = open_dataset(recipe.eval.data, recipe.eval.split, meta, recipe.eval.n, recipe.eval.seed)
     cal_data = cal_set.dataset(meta) if cal_set is not None else None
     if rank != 0:

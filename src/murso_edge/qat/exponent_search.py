@@ -31,7 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field
 class ExponentSearch(BaseModel):
     """``exponent_search`` of a pow2 QAT stage: which neighbours to try, on how many calibration images."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     images: int | None = Field(256, ge=1)  # the first N calibration images (None: all of them)
     offsets: list[int] = Field([-1, 1], min_length=1)  # exponent steps tried around the current one

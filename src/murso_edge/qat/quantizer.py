@@ -33,6 +33,7 @@ from torchao.quantization.pt2e.quantizer import (
 )
 from torchao.quantization.pt2e.quantizer.quantizer import Q_ANNOTATION_KEY
 
+from murso_edge.errors import UserError
 from murso_edge.qat.learned import LearnedScaleFakeQuantize
 from murso_edge.qat.observers import ActivationObserver, PerChannelWeightObserver, WeightObserver
 from murso_edge.qat.scheme import QatScheme
@@ -220,4 +221,4 @@ class MursoQuantizer(Quantizer):
                 raise ValueError(f"layer {module_path(node)!r} ({node.name}) was left unannotated")
         for pat in self.scheme.keep_float:
             if not any(fnmatch.fnmatchcase(p, pat) for p in self.float_layers):
-                raise ValueError(f"keep_float: pattern {pat!r} matches no Conv/Linear layer")
+                raise UserError(f"qat scheme.keep_float: pattern {pat!r} matches no Conv/Linear layer")

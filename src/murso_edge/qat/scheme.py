@@ -22,7 +22,7 @@ Pow2Rounding = Literal["up", "nearest", "mse"]
 class QatScheme(BaseModel):
     """Where and how the deployed graph is quantized. ``keep_float``: conv/linear module paths (globs) left float."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     weights: Literal["per_channel", "per_tensor"] = "per_channel"
     activations: Literal["uint8", "int8"] = "uint8"  # uint8: asymmetric; int8: symmetric (zero point 0)

@@ -24,7 +24,7 @@ from torch.optim.swa_utils import get_ema_multi_avg_fn, get_swa_multi_avg_fn
 class WeightAverage(BaseModel):
     """Average the weights from ``start_images`` on: ``ema`` with ``decay`` per optimiser step, or ``uniform``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     method: Literal["ema", "uniform"] = "ema"
     decay: float = Field(0.98, gt=0, lt=1)  # ema only: ~1 / (1 - decay) steps remembered

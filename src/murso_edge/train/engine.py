@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
+from murso_edge.errors import UserError
 from murso_edge.model.ursonet import ModelConfig
 from murso_edge.train.losses import distillation_loss, orientation_loss_bins, position_loss
 
@@ -35,7 +36,7 @@ class DistillSettings(BaseModel):
     """Distillation from a teacher (the unpruned / float model): KL on the orientation distribution over the
     student's kept bins (teacher renormalised over them), L1 or L2 on the position head's raw output."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     temperature: float = Field(1.0, gt=0)
     ori_weight: float = Field(1.0, ge=0)
@@ -205,6 +206,12 @@ def fit(
     rank, size = world()
     step_images = batch_size * size  # images per optimiser step over all ranks
     n_steps = max(0, (stop_at - start) // step_images)
+    if total_images < step_images:
+        # every step takes a whole global batch: fewer images than that would silently train nothing
+        raise UserError(
+            f"images: {total_images} is less than one global batch ({batch_size} per rank x {size} ranks); "
+            "the run would take no optimiser step"
+        )
     net = model
     if size > 1:  # DistributedDataParallel: gradients averaged over ranks, so every rank keeps the same weights
         from torch.nn.parallel import DistributedDataParallel

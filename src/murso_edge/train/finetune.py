@@ -36,7 +36,7 @@ RESERVED_SEEDS = tuple(sorted(set(SPLIT_SEEDS.values())))  # reference training 
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class FinetuneData(_Strict):
@@ -49,12 +49,12 @@ class FinetuneData(_Strict):
 class FinetuneOptim(_Strict):
     name: Literal["adamw", "sgd"] = "adamw"
     lr: float = Field(1e-4, gt=0)
-    momentum: float = 0.9
+    momentum: float = Field(0.9, ge=0, lt=1)
     weight_decay: float = Field(0.0, ge=0)
     schedule: Literal["cosine", "constant"] = "cosine"
     warmup_images: int = Field(0, ge=0)
     min_lr_ratio: float = Field(0.01, ge=0, le=1)
-    grad_clip: float | None = 5.0
+    grad_clip: float | None = Field(5.0, gt=0)  # None: no clipping
 
 
 class FitSettings(_Strict):
@@ -105,6 +105,19 @@ def check_end_state(cfg: FitSettings) -> None:
         raise ValueError(
             f"average.start_images: {cfg.average.start_images} is not before the run's end (images: {cfg.images})"
         )
+    if cfg.images < cfg.batch_size:
+        raise ValueError(
+            f"images: {cfg.images} is less than one batch (batch_size: {cfg.batch_size}); the run would take no "
+            "optimiser step"
+        )
+    # a schedule point after the run's end never happens: the run would silently not do what the recipe says
+    for field in ("freeze_bn_after_images", "freeze_observers_after_images"):
+        at = getattr(cfg, field, None)
+        if at is not None and at > cfg.images:
+            raise ValueError(f"{field}: {at} is after the run's end (images: {cfg.images}); leave it out instead")
+    if cfg.optim.warmup_images > cfg.images:
+        w = cfg.optim.warmup_images
+        raise ValueError(f"optim.warmup_images: {w} is after the run's end (images: {cfg.images})")
 
 
 def schedule_fn(settings: FitSettings):

@@ -25,7 +25,7 @@ from murso_edge.train.engine import FitHooks
 class KeepBest(BaseModel):
     """Score on ``val_images`` validation images before fine-tuning and every ``every_images``; keep the best."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     every_images: int = Field(400, ge=1)
     val_images: int = Field(300, ge=1)

@@ -11,7 +11,7 @@ from murso_edge.data.synthetic import SPLIT_SEEDS, SceneSpec
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class ModelSection(_Strict):
