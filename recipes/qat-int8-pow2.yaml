@@ -12,7 +12,7 @@ format_version: 2
 name: qat-int8-pow2
 seed: 0
 model: {path: models/reference-8bins.pt, bins: 8}
-eval: {data: synthetic, split: test, n: 2000}
+eval: {data: synthetic, split: test, n: 8000}   # 2000 cannot tell 1 % from 0 % (docs/qat.md)
 calibration: calibration/synthetic-256.yaml
 stages:
   - kind: fold_bn
