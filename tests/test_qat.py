@@ -14,6 +14,7 @@ import torch
 from torchao.quantization.pt2e.quantizer import DerivedQuantizationSpec, SharedQuantizationSpec
 from torchao.quantization.pt2e.quantizer.quantizer import Q_ANNOTATION_KEY
 
+from murso_edge.errors import UserError
 from murso_edge.model import MobileURSONet
 from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
 from murso_edge.model.ursonet import decode_orientation, decode_position
@@ -104,7 +105,7 @@ def test_quantizer_keep_float_and_per_channel_weights():
     second = [n for n in gm.graph.nodes if n.op == "call_function" and n.target == aten.conv2d.default][1]
     spec = _ann(second).input_qspec_map[second.args[1]]
     assert spec.qscheme == torch.per_channel_symmetric and spec.ch_axis == 0
-    with pytest.raises(ValueError, match="matches no Conv/Linear"):
+    with pytest.raises(UserError, match="matches no Conv/Linear"):  # a user's pattern: one line, not a traceback
         _annotated_graph(QatScheme(keep_float=["features.99.*"]))
 
 
