@@ -25,7 +25,7 @@ from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, Stag
 from murso_edge.qat.exponent_search import ExponentSearch
 from murso_edge.qat.scheme import QatScheme
 from murso_edge.train.engine import DistillSettings, ranks_weight_sha256
-from murso_edge.train.finetune import FinetuneOptim, FitSettings, check_end_state, finetune_model
+from murso_edge.train.finetune import FinetuneOptim, FitSettings, after_the_end, check_end_state, finetune_model
 from murso_edge.train.keep_best import BestKeeper, KeepBest
 
 
@@ -64,6 +64,9 @@ class QatSettings(FitSettings, StageSettings):
                 "so there are no BatchNorm statistics to freeze"
             )
         check_end_state(self)
+        f = self.freeze_observers_after_images
+        if f is not None and f > self.images:
+            raise ValueError(after_the_end("freeze_observers_after_images", f, self.images))
         if self.exponent_search is not None and (not self.scheme.pow2 or self.scheme.learn_scales == "off"):
             raise ValueError(
                 "exponent_search: needs scheme.pow2: true and scheme.learn_scales (it moves the exponents of the "

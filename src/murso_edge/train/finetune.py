@@ -74,6 +74,24 @@ class FitSettings(_Strict):
     # weight averaging over the end of the run (train/average.py); None: the weights of the last step
     average: WeightAverage | None = None
 
+    @model_validator(mode="after")
+    def _within_the_run(self) -> FitSettings:
+        """Whole batches, and schedule points that happen: otherwise the run silently does not do what it says."""
+        if self.images < self.batch_size:
+            raise ValueError(
+                f"images: {self.images} is less than one batch (batch_size: {self.batch_size}); the run would take "
+                "no optimiser step"
+            )
+        if self.freeze_bn_after_images is not None and self.freeze_bn_after_images > self.images:
+            raise ValueError(after_the_end("freeze_bn_after_images", self.freeze_bn_after_images, self.images))
+        if self.optim.warmup_images > self.images:
+            raise ValueError(after_the_end("optim.warmup_images", self.optim.warmup_images, self.images))
+        return self
+
+
+def after_the_end(field: str, at: int, images: int) -> str:
+    return f"{field}: {at} is after the run's end (images: {images}); leave it out instead"
+
 
 def resolve_device(name: str) -> str:
     """``auto``: cuda when torch sees a GPU, else cpu; ``cuda`` without one is the recipe's mistake."""
@@ -105,19 +123,6 @@ def check_end_state(cfg: FitSettings) -> None:
         raise ValueError(
             f"average.start_images: {cfg.average.start_images} is not before the run's end (images: {cfg.images})"
         )
-    if cfg.images < cfg.batch_size:
-        raise ValueError(
-            f"images: {cfg.images} is less than one batch (batch_size: {cfg.batch_size}); the run would take no "
-            "optimiser step"
-        )
-    # a schedule point after the run's end never happens: the run would silently not do what the recipe says
-    for field in ("freeze_bn_after_images", "freeze_observers_after_images"):
-        at = getattr(cfg, field, None)
-        if at is not None and at > cfg.images:
-            raise ValueError(f"{field}: {at} is after the run's end (images: {cfg.images}); leave it out instead")
-    if cfg.optim.warmup_images > cfg.images:
-        w = cfg.optim.warmup_images
-        raise ValueError(f"optim.warmup_images: {w} is after the run's end (images: {cfg.images})")
 
 
 def schedule_fn(settings: FitSettings):
