@@ -24,11 +24,12 @@ import typer
 import yaml
 from typer.testing import CliRunner
 
+from murso_edge.board import runtime as board
 from murso_edge.cli.common import user_errors
 from murso_edge.cli.main import app
 from murso_edge.errors import UserError
+from murso_edge.export.signing import keygen, sign_bundle
 from murso_edge.io import atomic_write, current_version, staged_dir, state_dir, sweep_stale_tmp
-from murso_edge.runtime import board
 
 runner = CliRunner()
 SRC = Path(__file__).resolve().parents[1] / "src"
@@ -764,9 +765,8 @@ def bundle(tmp_path):
     rng = np.random.default_rng(0)
     for i in range(3):
         cv2.imwrite(str(imgs / f"img{i}.jpg"), rng.integers(0, 255, (40, 64), dtype=np.uint8))
-    key = tmp_path / "board.key"
-    board.new_key(key)
-    return {"dir": b, "images": imgs, "key": key, "root": tmp_path}
+    key, pub, _ = keygen(tmp_path / "board.key")
+    return {"dir": b, "images": imgs, "key": key, "pub": pub, "root": tmp_path}
 
 
 def run_board(capsys, *args) -> tuple[int, str, str]:
@@ -804,8 +804,8 @@ def _swap_model(b: Path, reseal: bool) -> None:
 
 
 def test_signed_bundle_accepted_and_tampering_refused(bundle, capsys, record):
-    b, key, out = bundle["dir"], bundle["key"], bundle["root"] / "sub.csv"
-    board.sign_manifest(b / "manifest.json", key)
+    b, key, out = bundle["dir"], bundle["pub"], bundle["root"] / "sub.csv"
+    sign_bundle(b, bundle["key"])
     code, stdout, _ = run_board(capsys, "--bundle", b, "--verify-only", "--trust", key)
     assert code == 0 and "signature valid" in stdout
     record("signed bundle, --trust KEY", 0, "signature valid", "-")
@@ -816,19 +816,18 @@ def test_signed_bundle_accepted_and_tampering_refused(bundle, capsys, record):
 
 
 def test_unsigned_and_wrongly_signed_refused_with_trust(bundle, capsys, record):
-    b, key = bundle["dir"], bundle["key"]
+    b, key = bundle["dir"], bundle["pub"]
     code, _, err = run_board(capsys, "--bundle", b, "--verify-only", "--trust", key)
     assert code == 2 and "not signed" in board_error(err)
     record("unsigned bundle, --trust KEY", 2, "the bundle is not signed, and --trust requires ...", "-")
-    other = bundle["root"] / "other.key"
-    board.new_key(other)
-    board.sign_manifest(b / "manifest.json", other)
+    other, _, _ = keygen(bundle["root"] / "other.key")
+    sign_bundle(b, other)
     code, _, err = run_board(capsys, "--bundle", b, "--verify-only", "--trust", key)
     assert code == 2 and "not with the trusted key" in board_error(err)
     record("bundle signed with another key", 2, "signed with key X, not with the trusted key Y", "-")
+    sign_bundle(b, bundle["key"])
     man = json.loads((b / "manifest.json").read_text())
-    man["signature"]["value"] = "0" * 64
-    man["signature"]["key_id"] = board.key_id(board.read_key(key))
+    man["signature"]["value"] = "0" * 128
     (b / "manifest.json").write_text(json.dumps(man))
     code, _, err = run_board(capsys, "--bundle", b, "--verify-only", "--trust", key)
     assert code == 2 and "signature does not match" in board_error(err)
@@ -975,7 +974,7 @@ def test_board_bad_images_refused(bundle, capsys, record, case, how, want):
         ("--threads 0", ["--images", "IMGS", "--out", "x.csv", "--threads", "0"], "must be >= 1"),
         ("image folder missing", ["--images", "/nonexistent", "--out", "x.csv"], "image folder not found"),
         ("key file missing", ["--verify-only", "--trust", "/nonexistent.key"], "key file not found"),
-        ("key too short", ["--verify-only", "--trust", "SHORTKEY"], "a key needs at least 32 bytes"),
+        ("key not a PEM public key", ["--verify-only", "--trust", "SHORTKEY"], "not an Ed25519 public key"),
     ],
 )
 def test_board_bad_options(bundle, capsys, record, tmp_path, case, args, want):
@@ -1020,9 +1019,10 @@ def test_board_read_only_output(bundle, capsys, record, monkeypatch):
 def test_board_key_never_overwritten(tmp_path, capsys, record):
     key = tmp_path / "k"
     key.write_text("precious")
-    code, _, err = run_board(capsys, "--new-key", key)
-    assert code == 2 and "a key is never overwritten" in board_error(err) and key.read_text() == "precious"
-    record("run.py --new-key over an existing file", code, "exists; a key is never overwritten", "intact")
+    code, out = cli("keygen", "--out", key)
+    assert code == 2 and "never overwritten" in one_error_line(out) and key.read_text() == "precious"
+    assert not (tmp_path / "k.pub").exists()
+    record("murso-edge keygen --out over an existing file", code, "exists; a key file is never overwritten", "intact")
 
 
 # ----------------------------------------------------------------------------------------------- whole pipeline

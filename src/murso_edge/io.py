@@ -23,7 +23,7 @@
     next run completes.
 
 Every path the user names as an input can be noted with :func:`note_input` inside :func:`input_scope` (the CLI opens
-one per command), so that no output of that command can replace it. (The board runtime, ``runtime/board.py``,
+one per command), so that no output of that command can replace it. (The board runtime, ``board/runtime.py``,
 carries its own copy of the file helper because it must not import the toolkit.)
 """
 

@@ -21,6 +21,7 @@ from murso_edge.budget.targets import TargetProfile
 from murso_edge.config import load_config
 from murso_edge.errors import UserError
 from murso_edge.io import atomic_write
+from murso_edge.pipeline.report import load_report, select_candidate
 
 Limit = float | int | str | None
 
@@ -67,81 +68,6 @@ CHECKS = (
     ("peak_activation_bytes", "peak_activation_bytes_max", "B", "peak activation memory of one inference"),
     ("latency_ms_estimate", "latency_ms_max", "ms", "ESTIMATED latency on the target (MACs / calibrated rate)"),
 )
-
-
-def _report(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise UserError(f"{path}: report not found")
-    try:
-        rep = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
-        raise UserError(f"{path}: malformed report ({type(exc).__name__})") from None
-    if not isinstance(rep, dict):
-        raise UserError(f"{path}: malformed report: not a JSON object")
-    return rep
-
-
-def _number(v: Any, path: Path, field: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise UserError(f"{path}: malformed report: '{field}' is not a finite number")
-    return float(v)
-
-
-def select_candidate(rep: dict[str, Any], path: Path, name: str | None) -> dict[str, Any]:
-    """The candidate to gate: ``name``, else the report's final one (report v2); v1 reports have one, ``int8``.
-
-    Returns ``{name, file, sha256, precision, degradation}``. The degradation is re-derived from the candidate's
-    and the baseline's ESA, and a report whose stated degradation disagrees with its own figures is refused.
-    """
-    if rep.get("format_version") == 2:
-        cands = rep.get("candidates")
-        if not isinstance(cands, dict) or not cands:
-            raise UserError(f"{path}: malformed report: missing section 'candidates'")
-        name = name or rep.get("final")
-        if name not in cands:
-            raise UserError(f"{path}: no candidate {name!r} (candidates: {', '.join(sorted(cands))})")
-        c = cands[name]
-        base = rep.get("baseline")
-        if not isinstance(c, dict) or not isinstance(base, dict) or not isinstance(c.get("metrics"), dict):
-            raise UserError(f"{path}: malformed report: candidate {name!r} or 'baseline' incomplete")
-        esa = _number(c["metrics"].get("esa"), path, f"candidates.{name}.metrics.esa")
-        base_esa = _number(base.get("esa"), path, "baseline.esa")
-        stated = c.get("degradation") if isinstance(c.get("degradation"), dict) else {}
-        file, sha, precision = c.get("file"), c.get("sha256"), c.get("precision")
-        where = f"candidates.{name}.degradation"
-    else:
-        if name not in (None, "int8"):
-            raise UserError(f"{path}: a format v1 report has one candidate, 'int8'")
-        name = "int8"
-        for sect in ("float", "int8", "degradation", "files"):
-            if not isinstance(rep.get(sect), dict):
-                raise UserError(f"{path}: malformed report: missing section '{sect}'")
-        esa = _number(rep["int8"].get("esa"), path, "int8.esa")
-        base_esa = _number(rep["float"].get("esa"), path, "float.esa")
-        stated, file, precision = rep["degradation"], "model_int8.onnx", "int8"
-        sha = rep["files"].get(file, {}).get("sha256") if isinstance(rep["files"].get(file), dict) else None
-        where = "degradation"
-    if base_esa <= 0:
-        raise UserError(f"{path}: malformed report: baseline ESA {base_esa} is not positive")
-    if not isinstance(file, str) or "/" in file or "\\" in file or file.startswith(".") or not isinstance(sha, str):
-        raise UserError(f"{path}: malformed report: candidate {name!r} has no valid file name and sha256")
-    derived = {"esa_rel": (esa - base_esa) / base_esa, "esa_abs": esa - base_esa}
-    checks = [(where, stated)]
-    if rep.get("format_version") == 2 and name == rep.get("final") and isinstance(rep.get("degradation"), dict):
-        checks.append(("degradation", rep["degradation"]))  # the top-level copy scripts read must agree too
-    for where, stated in checks:
-        _agrees(path, where, stated, derived)
-    return {"name": name, "file": file, "sha256": sha, "precision": precision, "degradation": derived}
-
-
-def _agrees(path: Path, where: str, stated: dict[str, Any], derived: dict[str, float]) -> None:
-    for k, v in derived.items():
-        got = _number(stated.get(k), path, f"{where}.{k}")
-        if abs(got - v) > 1e-9 + 1e-6 * abs(v):
-            raise UserError(
-                f"{path}: field '{where}.{k}' ({got:.6g}) disagrees with the report's own ESA figures ({v:.6g}): "
-                "edited report?"
-            )
 
 
 def _artifact(report_path: Path, cand: dict[str, Any]) -> Path:
@@ -206,7 +132,7 @@ def verify_measurement(report_path: Path, rep: dict[str, Any], cand: dict[str, A
 def evaluate_gate(
     report_path: Path, target: TargetProfile, budget: Budget, candidate: str | None = None, verify: bool = False
 ) -> dict[str, Any]:
-    rep = _report(report_path)
+    rep = load_report(report_path)
     cand = select_candidate(rep, report_path, candidate)
     art = _artifact(report_path, cand)
     if verify:

@@ -459,7 +459,7 @@ def export(
     target: str | None = typer.Option(None, "--target", help="Record this target profile in the manifest."),
     precision: str | None = typer.Option(None, "--precision", help="Deprecated: 'fp32' = --candidate fp32."),
     sign_key: Path | None = typer.Option(
-        None, "--sign-key", help="Sign the bundle digest with this key (run.py --new-key KEY makes one)."
+        None, "--sign-key", help="Sign the bundle digest with this Ed25519 private key (murso-edge keygen makes one)."
     ),
     set_: list[str] = typer.Option([], "--set", help="Override one recipe field."),
 ) -> None:
@@ -487,6 +487,43 @@ def export(
     for name, f in man["files"].items():
         t.add_row(name, f"{f['bytes']:,}", f["sha256"][:16] + "...")
     console.print(t)
+    if "signature" in man:
+        console.print(
+            f"signed (ed25519, public key sha256 {man['signature']['public_key_sha256'][:16]}...), "
+            f"bundle digest {man['bundle_digest']}",
+            soft_wrap=True,
+        )
+
+
+@app.command()
+@user_errors
+def keygen(
+    out: Path = typer.Option(..., "--out", help="Private key file to write (its public key goes to OUT.pub)."),
+) -> None:
+    """Make an Ed25519 signing key pair: OUT (private, mode 0600, stays on the signing host) and OUT.pub (boards)."""
+    from murso_edge.export.signing import keygen as make_keys
+
+    key, pub, fingerprint = make_keys(out)
+    console.print(
+        f"{key}: Ed25519 private key (mode 0600; keep it on the signing host); {pub}: public key sha256 "
+        f"{fingerprint[:16]}... (give it to the boards: run.py --trust {pub.name})",
+        soft_wrap=True,
+    )
+
+
+@app.command()
+@user_errors
+def sign(
+    bundle: Path = typer.Option(..., "--bundle", help="Bundle folder to sign (or re-sign) in place."),
+    key: Path = typer.Option(..., "--key", help="Ed25519 private key (murso-edge keygen --out KEY)."),
+) -> None:
+    """Sign an existing bundle, e.g. one signed with the retired HMAC scheme, after checking every file."""
+    from murso_edge.export.signing import sign_bundle
+
+    digest, fingerprint = sign_bundle(bundle, key)
+    console.print(
+        f"{bundle}: signed (ed25519, public key sha256 {fingerprint[:16]}...), bundle digest {digest}", soft_wrap=True
+    )
 
 
 @app.command()

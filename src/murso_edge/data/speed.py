@@ -21,11 +21,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+from murso_edge.board.runtime import ImageError, decode_image
 from murso_edge.data.base import PoseSample
 from murso_edge.data.geometry import Camera
 from murso_edge.errors import BadDataError, UserError
 from murso_edge.io import atomic_write, current_version, guard_output_file, note_input, staged_dir
-from murso_edge.runtime.board import ImageError, decode_image
 
 SPEED_SPLITS = ("train", "test", "real", "real_test")
 SPEEDPLUS_SPLITS = ("synthetic/train", "synthetic/validation", "lightbox/test", "sunlamp/test")

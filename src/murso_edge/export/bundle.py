@@ -5,9 +5,11 @@ appended, so the graph maps an image to ``position`` and ``quaternion``; standar
 or another runtime), ``model.onnx`` (the same graph as onnxruntime fuses it, saved offline without x86-only
 rewrites: what ``run.py`` runs, with graph optimisations off, so that x86 and ARM execute the same kernels; see
 ``export/ort_optimize.py``), ``preprocess.json``, ``decoding.json`` (the bins' quaternions, for runtimes that would
-rather decode themselves), ``run.py`` (the torch-free board runtime) and ``manifest.json`` (sha256 of every file,
-the model card's metrics, the target profile, tool and library versions). Written to a staging folder and renamed
-into place.
+rather decode themselves), ``run.py`` (the torch-free board runtime, :mod:`murso_edge.board.runtime`),
+``pil_resize.py`` for a model fed the authors' way, and ``manifest.json`` (sha256 of every file, the model card's
+metrics, the target profile, tool and library versions, the bundle digest and, with ``--sign-key``, an Ed25519
+signature of it). Written to a staging folder and renamed into place; the signing key is read and checked before
+anything is built.
 """
 
 from __future__ import annotations
@@ -21,23 +23,24 @@ import numpy as np
 import onnx
 from onnxruntime import __version__ as ort_version
 
-from murso_edge.budget.gate import select_candidate
+from murso_edge.board import runtime as board
 from murso_edge.errors import UserError
 from murso_edge.export.artifacts import REPORT_JSON, sha256_file, versions
 from murso_edge.export.decode_graph import SQUARINGS, append_decoding
 from murso_edge.export.onnx_graph import get_meta, save_onnx_atomic, set_meta
 from murso_edge.export.ort_optimize import HOST_ONLY_OPTIMIZERS, optimize_offline
+from murso_edge.export.signing import load_signing_key, manifest_text, signed
 from murso_edge.io import staged_dir
-from murso_edge.runtime import board
+from murso_edge.pipeline.report import load_report, select_candidate
 
-BUNDLE_FORMAT = "murso-edge-bundle"
 CARD_KEYS = ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images")
 
 
-def _candidate_metrics(report: dict[str, Any], name: str) -> dict[str, Any]:
-    if report.get("format_version") == 2:
-        return report["candidates"][name]["metrics"]
-    return report["int8"]
+def _card(block: Any, path: Path, where: str) -> dict[str, Any]:
+    """The model card's figures from one report section (a report is untrusted: a missing key is one line)."""
+    if not isinstance(block, dict) or not all(k in block for k in CARD_KEYS):
+        raise UserError(f"{path}: malformed report: '{where}' lacks one of {', '.join(CARD_KEYS)}")
+    return {k: block[k] for k in CARD_KEYS}
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -55,21 +58,17 @@ def export_bundle(
     candidate: str | None = None,
     sign_key: Path | None = None,
 ) -> dict[str, Any]:
-    """Bundle one candidate of a run (default: the report's final one; ``fp32`` for the float twin)."""
-    if not report_path.is_file():
-        raise UserError(f"{report_path}: no report; run 'murso-edge quantize --recipe ...' first")
-    try:
-        report = json.loads(report_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise UserError(f"{report_path}: malformed report ({type(exc).__name__})") from None
-    if not isinstance(report, dict):
-        raise UserError(f"{report_path}: malformed report: not a JSON object")
+    """Bundle one candidate of a run (default: the report's final one; ``fp32`` for the float twin); with
+    ``sign_key``, sign it (the key is read first: a missing or malformed key costs no build)."""
+    key = load_signing_key(sign_key) if sign_key is not None else None
+    report = load_report(report_path)
     cand = select_candidate(report, report_path, candidate)
     art = report_path.parent / cand["file"]
     if not art.is_file() or sha256_file(art) != cand["sha256"]:
         raise UserError(f"{art}: missing or not the artifact the report describes (re-run quantize)")
     precision = cand["precision"] if cand["precision"] in ("int8", "fp32") else "fp32"
-    metrics = _candidate_metrics(report, cand["name"])
+    this_bundle = _card(cand["metrics"], report_path, f"candidates.{cand['name']}.metrics")
+    float_card = _card(report.get("float"), report_path, "float")
     proto = onnx.load(str(art))
     meta = get_meta(proto)
     if meta is None:
@@ -83,7 +82,8 @@ def export_bundle(
     decoded = append_decoding(proto, meta.model.orientation_bins(), meta.model.position_encoding)
     set_meta(decoded, meta)
 
-    with staged_dir(out, inputs=[report_path.parent, report_path], kind="bundle") as stage:
+    inputs = [report_path.parent, report_path, *([sign_key] if sign_key is not None else [])]
+    with staged_dir(out, inputs=inputs, kind="bundle") as stage:
         portable = "model.qdq.onnx" if precision == "int8" else "model.float.onnx"
         save_onnx_atomic(decoded, stage / portable)
         optimize_offline(stage / portable, stage / "model.onnx")
@@ -126,11 +126,11 @@ def export_bundle(
         if pre.resize == "pil_bilinear":
             from murso_edge.data import pil_resize
 
-            shutil.copyfile(pil_resize.__file__, stage / "pil_resize.py")
+            shutil.copyfile(pil_resize.__file__, stage / board.PIL_RESIZE_FILE)
         files = {p.name: {"bytes": p.stat().st_size, "sha256": sha256_file(p)} for p in sorted(stage.iterdir())}
         manifest = {
-            "format": BUNDLE_FORMAT,
-            "format_version": 1,
+            "format": board.BUNDLE_FORMAT,
+            "format_version": board.BUNDLE_FORMAT_VERSION,
             "model": "model.onnx",
             "graph": {
                 "pre_optimized": True,
@@ -146,10 +146,10 @@ def export_bundle(
             "model_card": {
                 "source_model": report.get("model"),
                 "evaluated_on": report.get("data"),
-                "float": {k: report["float"][k] for k in CARD_KEYS},
+                "float": float_card,
                 "candidate": cand["name"],
-                "this_bundle": {k: metrics[k] for k in CARD_KEYS},
-                **({"int8": {k: metrics[k] for k in CARD_KEYS}} if precision == "int8" else {}),
+                "this_bundle": this_bundle,
+                **({"int8": this_bundle} if precision == "int8" else {}),
                 "degradation": cand["degradation"],
                 "training": meta.training.get("data", ""),
             },
@@ -158,9 +158,7 @@ def export_bundle(
             "requirements": ["numpy", "onnxruntime", "opencv-python-headless"],
             "versions": versions(),
         }
-        manifest = board.seal_manifest(manifest)  # records bundle_digest: the hash of the manifest's content
-        _write_json(stage / "manifest.json", manifest)
-        if sign_key is not None:
-            board.sign_manifest(stage / "manifest.json", sign_key)
-            manifest = json.loads((stage / "manifest.json").read_text())
+        # bundle_digest: the hash of the manifest's content, which hashes every file; the signature signs that digest
+        manifest = signed(manifest, key) if key is not None else board.seal_manifest(manifest)
+        (stage / board.MANIFEST).write_text(manifest_text(manifest))
     return manifest

@@ -5,6 +5,9 @@ where the stage changed the model), ``candidates`` (every artifact: precision, f
 degradation against the baseline), ``final`` (the candidate gate and export take by default). The final
 candidate's metric keys (``esa``, ``e_q_deg``, ``e_t_rel``, ``e_t_m``, ``n_images``) and ``degradation.esa_rel``
 sit at the top level, as in report v1; v1's ``float``, ``float_onnx``, ``int8`` sections are kept.
+
+Reading one back is here too (:func:`load_report`, :func:`select_candidate`): ``gate`` and ``export`` take a
+candidate from a report the same way, with the same checks.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from murso_edge.errors import UserError
 from murso_edge.export.artifacts import REPORT_JSON, REPORT_MD
 
 REPORT_FORMAT = "murso-edge-report"
@@ -157,3 +161,92 @@ def render_markdown(r: dict[str, Any]) -> str:
 def write_reports(folder: Path, report: dict[str, Any]) -> None:
     (folder / REPORT_JSON).write_text(json.dumps(report, indent=2) + "\n")
     (folder / REPORT_MD).write_text(render_markdown(report))
+
+
+# ------------------------------------------------------------------------------------------------ reading
+
+
+def load_report(path: Path) -> dict[str, Any]:
+    """``report.json`` as a dict, or one line naming the file (a report is untrusted input: gate and export read
+    reports they did not write)."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: report not found; run 'murso-edge quantize --recipe ...' first")
+    try:
+        rep = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError, RecursionError) as exc:
+        raise UserError(f"{path}: malformed report ({type(exc).__name__})") from None
+    if not isinstance(rep, dict):
+        raise UserError(f"{path}: malformed report: not a JSON object")
+    return rep
+
+
+def _number(v: Any, path: Path, field: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise UserError(f"{path}: malformed report: '{field}' is not a finite number")
+    return float(v)
+
+
+def select_candidate(rep: dict[str, Any], path: Path, name: str | None) -> dict[str, Any]:
+    """The candidate to gate or export: ``name``, else the report's final one (report v2); v1 reports have one,
+    ``int8``.
+
+    Returns ``{name, file, sha256, precision, metrics, degradation}``. The degradation is re-derived from the
+    candidate's and the baseline's ESA, and a report whose stated degradation disagrees with its own figures is refused.
+    """
+    if rep.get("format_version") == 2:
+        cands = rep.get("candidates")
+        if not isinstance(cands, dict) or not cands:
+            raise UserError(f"{path}: malformed report: missing section 'candidates'")
+        name = name or rep.get("final")
+        if name not in cands:
+            raise UserError(f"{path}: no candidate {name!r} (candidates: {', '.join(sorted(cands))})")
+        c = cands[name]
+        base = rep.get("baseline")
+        if not isinstance(c, dict) or not isinstance(base, dict) or not isinstance(c.get("metrics"), dict):
+            raise UserError(f"{path}: malformed report: candidate {name!r} or 'baseline' incomplete")
+        esa = _number(c["metrics"].get("esa"), path, f"candidates.{name}.metrics.esa")
+        base_esa = _number(base.get("esa"), path, "baseline.esa")
+        stated = c.get("degradation") if isinstance(c.get("degradation"), dict) else {}
+        file, sha, precision, metrics = c.get("file"), c.get("sha256"), c.get("precision"), c["metrics"]
+        where = f"candidates.{name}.degradation"
+    else:
+        if name not in (None, "int8"):
+            raise UserError(f"{path}: a format v1 report has one candidate, 'int8'")
+        name = "int8"
+        for sect in ("float", "int8", "degradation", "files"):
+            if not isinstance(rep.get(sect), dict):
+                raise UserError(f"{path}: malformed report: missing section '{sect}'")
+        esa = _number(rep["int8"].get("esa"), path, "int8.esa")
+        base_esa = _number(rep["float"].get("esa"), path, "float.esa")
+        stated, file, precision, metrics = rep["degradation"], "model_int8.onnx", "int8", rep["int8"]
+        sha = rep["files"].get(file, {}).get("sha256") if isinstance(rep["files"].get(file), dict) else None
+        where = "degradation"
+    if base_esa <= 0:
+        raise UserError(f"{path}: malformed report: baseline ESA {base_esa} is not positive")
+    if not isinstance(file, str) or "/" in file or "\\" in file or file.startswith(".") or not isinstance(sha, str):
+        raise UserError(f"{path}: malformed report: candidate {name!r} has no valid file name and sha256")
+    derived = {"esa_rel": (esa - base_esa) / base_esa, "esa_abs": esa - base_esa}
+    checks = [(where, stated)]
+    if rep.get("format_version") == 2 and name == rep.get("final") and isinstance(rep.get("degradation"), dict):
+        checks.append(("degradation", rep["degradation"]))  # the top-level copy scripts read must agree too
+    for where, stated in checks:
+        _agrees(path, where, stated, derived)
+    return {
+        "name": name,
+        "file": file,
+        "sha256": sha,
+        "precision": precision,
+        "metrics": metrics,
+        "degradation": derived,
+    }
+
+
+def _agrees(path: Path, where: str, stated: dict[str, Any], derived: dict[str, float]) -> None:
+    for k, v in derived.items():
+        got = _number(stated.get(k), path, f"{where}.{k}")
+        if abs(got - v) > 1e-9 + 1e-6 * abs(v):
+            raise UserError(
+                f"{path}: field '{where}.{k}' ({got:.6g}) disagrees with the report's own ESA figures ({v:.6g}): "
+                "edited report?"
+            )

@@ -1,55 +1,74 @@
 """murso-edge board runtime: run a deploy bundle on a folder of images (numpy + onnxruntime + opencv only).
 
 This file is self-contained on purpose: ``murso-edge export`` copies it into every bundle as ``run.py``, so the
-board needs no torch and no murso-edge install. It
+board needs no torch and no murso-edge install; it imports nothing from murso_edge (the package
+``murso_edge.board`` is a leaf, and a test holds it to that). It
 
-1. checks ``manifest.json``: every listed file against its sha256 and size, the model it runs and
-   ``preprocess.json`` among them (no file outside the list is ever read), and the manifest itself against its
-   ``bundle_digest`` (sha256 of the manifest's canonical JSON without the digest and the signature). It prints the
-   bundle digest: compare it with the one published with the bundle, or pin it with ``--digest``;
-2. with ``--trust KEY``, requires a valid signature of that digest (HMAC-SHA256 with a provisioned key; see
-   below), so that a bundle changed by someone who also rewrote the hashes is refused;
-3. pre-processes each image exactly as ``preprocess.json`` says (the same function the toolkit trains with);
-4. runs the model (the verified bytes, not a second read of the file), whose graph already decodes the pose, and
-   writes the Kelvins submission CSV ``filename, qw, qx, qy, qz, x, y, z``; optionally per-image wall times.
+1. isolates its imports before any other statement: Python puts the script's folder first on ``sys.path``, so a
+   ``numpy.py`` or ``cv2.py`` dropped next to ``run.py`` would be imported instead of the real package (what
+   ``python -P`` does, done here so that the plain ``python run.py`` is safe too). Code a bundle carries
+   (``pil_resize.py``) is executed from its verified bytes, never imported from the bundle folder;
+2. checks ``manifest.json``: every listed file against its sha256 and size, the model it runs and
+   ``preprocess.json`` among them, and the manifest itself against its ``bundle_digest`` (sha256 of the manifest's
+   canonical JSON without the digest and the signature). It prints the bundle digest: compare it with the one
+   published with the bundle, or pin it with ``--digest``. With ``--trust`` or ``--verify-only`` a file or folder
+   in the bundle that the manifest does not list is refused by name (nothing runs beside the signed files);
+3. with ``--trust KEY.pub``, requires a valid Ed25519 signature of that digest by the matching private key
+   (``murso-edge keygen`` makes the pair, ``murso-edge export --sign-key`` or ``murso-edge sign`` signs); the board
+   holds only the public key, which cannot sign. ``cryptography`` is imported only then;
+4. pre-processes each image exactly as ``preprocess.json`` says (the same function the toolkit trains with);
+5. runs the model (the verified bytes, not a second read of the file), whose graph already decodes the pose, and
+   writes the Kelvins submission CSV ``filename, qw, qx, qy, qz, x, y, z``; optionally per-image wall times. An
+   output never replaces a file the run reads or trusts (the key, the manifest, any bundle file, an image, this
+   script), compared after resolving links and ``..`` and by inode, and is never written into the bundle folder.
 
 What each check protects against: the hashes and the digest detect **corruption** (a bad copy, a flipped bit, a
-truncated file); anyone who can edit the bundle can also rewrite its hashes and digest. Only the **signature**
-detects **tampering**, and only if the key is secret and this ``run.py`` is itself a trusted copy (run the one
-installed on the board, not the one inside an unchecked bundle). HMAC is symmetric: whoever holds the key can
-sign, so provision it only to the signing host and the boards.
+truncated file) of the listed files; anyone who can edit the bundle can also rewrite them. The **signature**
+establishes **origin** (the holder of the private key made this manifest, so a changed file or a rewritten hash is
+refused), but only if this ``run.py`` is itself a trusted copy: run the one installed on the board
+(``python3 -I /opt/murso/run.py --bundle B --trust KEY.pub ...``), not the one inside an unchecked bundle. The
+**unlisted-file refusal** catches code dropped beside the signed files; the **import isolation** keeps such a file
+from hijacking even an unsigned run.
 
 Every expected failure (a bad bundle, image, option or path, an interrupt) is one ``run.py: error: ...`` line on
 stderr and exit code 2 (130 for Ctrl-C, 143 for SIGTERM); nothing half written is left.
 
 Usage on the board::
 
-    python3 run.py --bundle . --images /data/speed/images/test --out submission.csv [--timing timing.csv]
-    python3 run.py --bundle . --verify-only [--trust board.key] [--digest sha256:...]
-
-On the signing host::
-
-    python3 run.py --new-key signing.key           # 32 random bytes, hex, mode 0600
-    python3 run.py --bundle bundle --sign signing.key
+    python3 -I /opt/murso/run.py --bundle /opt/murso/bundle --trust /etc/murso/board.pub \\
+        --images /data/speed/images/test --out submission.csv [--timing timing.csv]
+    python3 -I /opt/murso/run.py --bundle /opt/murso/bundle --verify-only [--trust board.pub] [--digest sha256:...]
 """
 
-from __future__ import annotations
+# ruff: noqa: E402 - the isolation below must run before every other import, including the standard library's
+
+import sys
+
+if __name__ == "__main__":
+    # Unless -P / -I already did it, sys.path[0] is this script's folder (or '' under -c): drop it before the
+    # first import that searches sys.path. Only ``sys`` (built in) has been touched so far.
+    if sys.path and not (sys.flags.isolated or getattr(sys.flags, "safe_path", False)):
+        del sys.path[0]
+
+import os
+
+if __name__ == "__main__":
+    _HERE = os.path.dirname(os.path.realpath(__file__))
+    sys.path[:] = [p for p in sys.path if os.path.realpath(p or os.curdir) != _HERE]  # also via PYTHONPATH or cwd
+    sys.dont_write_bytecode = True  # nothing imported here may leave a __pycache__ beside the signed files
 
 import argparse
 import contextlib
 import csv
-import functools
 import hashlib
-import hmac
 import io
 import json
 import math
-import os
 import secrets
 import signal
-import sys
 import time
-from collections.abc import Iterator
+import types
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -60,14 +79,24 @@ EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143
 BUNDLE_FORMAT = "murso-edge-bundle"
-SIGNATURE_ALG = "hmac-sha256"
-SIGNATURE_CONTEXT = b"murso-edge bundle digest v1\n"
-MIN_KEY_BYTES = 32
+# 1: HMAC-SHA256 signatures (retired: whoever could verify could sign); 2: Ed25519 signatures
+BUNDLE_FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
+SIGNATURE_ALG = "ed25519"
+LEGACY_SIGNATURE_ALG = "hmac-sha256"
+SIGNATURE_CONTEXT = b"murso-edge bundle digest, ed25519 v2\n"
+MAX_KEY_FILE_BYTES = 64 << 10
 MAX_IMAGE_BYTES = 256 << 20
 TMP_SUFFIX = ".murso-tmp"
 UNSIGNED_FIELDS = ("bundle_digest", "signature")
+MANIFEST = "manifest.json"
 PREPROCESS_FILE = "preprocess.json"
+PIL_RESIZE_FILE = "pil_resize.py"
 NEEDS = ("numpy", "onnxruntime", "opencv-python-headless")
+RESIGN_HINT = (
+    "re-sign it with an Ed25519 key: 'murso-edge keygen --out KEY' once, then 'murso-edge sign --bundle BUNDLE "
+    "--key KEY' (or 'murso-edge export ... --sign-key KEY'), and give the board KEY.pub"
+)
 
 
 class BundleError(Exception):
@@ -86,30 +115,26 @@ class _Terminated(KeyboardInterrupt):
 
 
 RESIZE_METHODS = ("area", "pil_bilinear")
+Resize = Callable[[np.ndarray, tuple[int, int]], np.ndarray]
 
 
-@functools.lru_cache(maxsize=1)
-def _pil_resize_fn():
-    """Pillow-exact antialiased bilinear resize (pure numpy): the bundle's own copy when run from a bundle, else the
-    toolkit's. Sibling first, so a board with murso-edge installed does not import torch."""
-    try:
-        from pil_resize import pil_resize  # type: ignore[import-not-found]
-    except ImportError:
-        from murso_edge.data.pil_resize import pil_resize
-    return pil_resize
-
-
-def preprocess(image: np.ndarray, width: int, height: int, mean, std, resize: str = "area") -> np.ndarray:
+def preprocess(
+    image: np.ndarray, width: int, height: int, mean, std, resize: str = "area", pil_resize: Resize | None = None
+) -> np.ndarray:
     """uint8 grayscale (H, W) or RGB (H, W, 3) image -> float32 (3, height, width), normalised.
 
     ``resize="area"`` (murso-edge's models): shrink with area averaging (cv2.INTER_AREA), enlarge bilinearly.
     ``resize="pil_bilinear"`` (the authors' checkpoints): Pillow's antialiased bilinear resize, bit-exact, then
-    ``x / 255`` exactly as torchvision's ``ToTensor``. Grayscale is replicated to three channels after resizing
-    (the same values, a third of the work); values are scaled to [0, 1] and normalised per channel.
+    ``x / 255`` exactly as torchvision's ``ToTensor``; ``pil_resize`` is that function (the toolkit passes
+    ``murso_edge.data.pil_resize.pil_resize``, the board the bundle's verified copy of it: this package may not
+    import the toolkit). Grayscale is replicated to three channels after resizing (the same values, a third of the
+    work); values are scaled to [0, 1] and normalised per channel.
     """
     if resize == "pil_bilinear":
         if image.shape[:2] != (height, width):
-            image = _pil_resize_fn()(image, (width, height))
+            if pil_resize is None:
+                raise ValueError("resize 'pil_bilinear' needs the pil_resize function")
+            image = pil_resize(image, (width, height))
         x = image.astype(np.float32) / np.float32(255.0)
     else:
         import cv2
@@ -191,7 +216,7 @@ def _plain_name(name: Any) -> bool:
     """A file name inside the bundle folder itself: no folders, no climbing out, not the manifest."""
     return (
         isinstance(name, str)
-        and name not in ("", ".", "..", "manifest.json")
+        and name not in ("", ".", "..", MANIFEST)
         and "/" not in name
         and "\\" not in name
         and "\x00" not in name
@@ -213,7 +238,7 @@ def _check_entry(name: Any, entry: Any, man_path: Path) -> None:
 
 def read_manifest(bundle: Path) -> dict[str, Any]:
     """Parse and check the manifest's structure and self-digest (not yet the files)."""
-    man_path = bundle / "manifest.json"
+    man_path = bundle / MANIFEST
     if not man_path.is_file():
         raise BundleError(f"{man_path}: manifest not found (not a murso-edge bundle?)")
     try:
@@ -224,6 +249,12 @@ def read_manifest(bundle: Path) -> dict[str, Any]:
         raise BundleError(f"{man_path}: malformed manifest (expected a JSON object)")
     if manifest.get("format") != BUNDLE_FORMAT:
         raise BundleError(f"{man_path}: format {manifest.get('format')!r} is not {BUNDLE_FORMAT!r}")
+    version = manifest.get("format_version", 1)
+    if version not in READABLE_FORMAT_VERSIONS or isinstance(version, bool):
+        raise BundleError(
+            f"{man_path}: format_version {version!r} is not one this run.py reads ({READABLE_FORMAT_VERSIONS}); "
+            "use the run.py of the murso-edge that exported it"
+        )
     files = manifest.get("files")
     if not isinstance(files, dict) or not files:
         raise BundleError(f"{man_path}: 'files' lists nothing to verify (a manifest must hash the bundle's files)")
@@ -253,81 +284,155 @@ def read_verified(bundle: Path, manifest: dict[str, Any], name: str) -> bytes:
     return data
 
 
-def verify_bundle(bundle: Path, key: bytes | None = None, expect_digest: str | None = None) -> dict[str, Any]:
-    """Check the manifest, every listed file, and (with ``key``) the signature; returns the manifest."""
+def unlisted_entries(bundle: Path, manifest: dict[str, Any]) -> list[str]:
+    """Names in the bundle folder that the manifest does not list: files, folders (``__pycache__`` too), links.
+
+    This runtime never writes into the bundle (its outputs may not go there, it imports nothing from there and
+    keeps Python from writing byte code), so anything unlisted came from elsewhere and is refused, not skipped.
+    """
+    listed = set(manifest["files"]) | {MANIFEST}
+    return sorted(e.name for e in bundle.iterdir() if e.name not in listed)
+
+
+def verify_bundle(
+    bundle: Path,
+    key: Any | None = None,
+    expect_digest: str | None = None,
+    strict: bool = False,
+) -> dict[str, Any]:
+    """Check the manifest, every listed file, with ``strict`` that nothing else is there, and (with ``key``, an
+    Ed25519 public key from :func:`read_public_key`) the signature; returns the manifest."""
     manifest = read_manifest(bundle)
+    if strict or key is not None:
+        extra = unlisted_entries(bundle, manifest)
+        if extra:
+            raise BundleError(
+                f"{bundle}: {', '.join(extra)}: not listed in the manifest (dropped into the bundle after it was "
+                "made); refusing to run beside unlisted files: remove them or re-export"
+            )
     for name in manifest["files"]:
         read_verified(bundle, manifest, name)
     digest = bundle_digest(manifest)
     if expect_digest is not None and expect_digest.removeprefix("sha256:") != digest.removeprefix("sha256:"):
         raise BundleError(f"{bundle}: bundle digest {digest} is not the expected {expect_digest}")
     if key is not None:
-        check_signature(manifest, key, bundle / "manifest.json")
+        check_signature(manifest, key, bundle / MANIFEST)
     return manifest
 
 
-# ------------------------------------------------------------------------------------------------ signing
+def load_bundle_module(bundle: Path, manifest: dict[str, Any], name: str) -> types.ModuleType:
+    """Execute a Python file the bundle carries from its verified bytes, as a private module.
+
+    Never an import from the bundle folder: what runs is exactly what was hashed (and, under ``--trust``, signed),
+    and the folder never joins ``sys.path``.
+    """
+    data = read_verified(bundle, manifest, name)
+    mod = types.ModuleType(f"_murso_bundle_{name.removesuffix('.py')}")
+    mod.__file__ = str(bundle / name)
+    code = compile(data, str(bundle / name), "exec", dont_inherit=True)
+    sys.modules[mod.__name__] = mod
+    try:
+        exec(code, mod.__dict__)  # noqa: S102 - verified bytes of the bundle, the point of this function
+    except Exception as exc:  # noqa: BLE001 - a broken file inside a bundle whose hash matched
+        sys.modules.pop(mod.__name__, None)
+        raise BundleError(f"{bundle / name}: cannot be loaded ({type(exc).__name__}: {exc})") from None
+    return mod
 
 
-def key_id(key: bytes) -> str:
-    """A public name for a key (not the key): the first 16 hex digits of its sha256."""
-    return sha256_bytes(b"murso-edge key id\n" + key)[:16]
+# ------------------------------------------------------------------------------------------------ signatures
 
 
-def read_key(path: Path) -> bytes:
-    """A provisioned key file: 64+ hex digits (what ``--new-key`` writes) or 32+ raw bytes."""
+def _ed25519() -> Any:
+    """``cryptography``'s Ed25519 module, imported only when a signature is checked (a board may not have it)."""
+    try:
+        from cryptography.hazmat.primitives.asymmetric import ed25519
+    except ImportError:
+        raise BundleError(
+            "--trust needs the Python package 'cryptography' to check Ed25519 signatures "
+            "(pip install cryptography); nothing was run"
+        ) from None
+    return ed25519
+
+
+def signed_message(digest: str) -> bytes:
+    """What is signed: a fixed context line (no other murso-edge signature can be replayed as this) and the digest."""
+    return SIGNATURE_CONTEXT + digest.encode("ascii")
+
+
+def raw_public_key(key: Any) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+
+
+def public_key_sha256(key: Any) -> str:
+    """The public name of a key pair: sha256 (hex) of the 32 raw bytes of its Ed25519 public key."""
+    return sha256_bytes(raw_public_key(key))
+
+
+def read_public_key(path: Path) -> Any:
+    """An Ed25519 public key file (PEM, as ``murso-edge keygen`` writes ``KEY.pub``), checked before anything runs."""
     path = Path(path)
     if not path.is_file():
-        raise BundleError(f"{path}: key file not found")
-    raw = path.read_bytes()
-    text = raw.strip()
+        raise BundleError(f"{path}: public key file not found")
+    if path.stat().st_size > MAX_KEY_FILE_BYTES:
+        raise BundleError(f"{path}: {path.stat().st_size} bytes, not a public key file")
+    data = path.read_bytes()
+    if b"PRIVATE KEY" in data:
+        raise BundleError(
+            f"{path}: a private key; the board needs only the public key (KEY.pub from murso-edge keygen), "
+            "and the private key should stay on the signing host"
+        )
+    ed25519 = _ed25519()
+    from cryptography.exceptions import UnsupportedAlgorithm
+    from cryptography.hazmat.primitives import serialization
+
     try:
-        key = bytes.fromhex(text.decode("ascii")) if len(text) >= 2 * MIN_KEY_BYTES else raw
-    except (UnicodeDecodeError, ValueError):
-        key = raw
-    if len(key) < MIN_KEY_BYTES:
-        raise BundleError(f"{path}: a key needs at least {MIN_KEY_BYTES} bytes (or {2 * MIN_KEY_BYTES} hex digits)")
+        key = serialization.load_pem_public_key(data)
+    except (ValueError, TypeError, UnsupportedAlgorithm):
+        raise BundleError(
+            f"{path}: not an Ed25519 public key in PEM form (what 'murso-edge keygen --out KEY' writes as KEY.pub); "
+            "an HMAC key from the old 'run.py --new-key' is no longer accepted"
+        ) from None
+    if not isinstance(key, ed25519.Ed25519PublicKey):
+        raise BundleError(f"{path}: a {type(key).__name__.removeprefix('_')}, not an Ed25519 public key")
     return key
 
 
-def signature_of(digest: str, key: bytes) -> str:
-    return hmac.new(key, SIGNATURE_CONTEXT + digest.encode(), hashlib.sha256).hexdigest()
-
-
-def check_signature(manifest: dict[str, Any], key: bytes, man_path: Path) -> None:
-    """Refuse an unsigned bundle, one signed with another key, and one whose signature does not match."""
+def check_signature(manifest: dict[str, Any], key: Any, man_path: Path) -> None:
+    """Refuse an unsigned bundle, one signed with HMAC (retired) or by another key, and a mismatched signature."""
     sig = manifest.get("signature")
     if sig is None:
         raise BundleError(f"{man_path}: the bundle is not signed, and --trust requires a signed bundle")
-    if not isinstance(sig, dict) or sig.get("alg") != SIGNATURE_ALG or not isinstance(sig.get("value"), str):
-        raise BundleError(f"{man_path}: unsupported or malformed signature (expected alg {SIGNATURE_ALG!r})")
-    if sig.get("key_id") != key_id(key):
-        raise BundleError(f"{man_path}: signed with key {sig.get('key_id')!r}, not with the trusted key {key_id(key)}")
-    if not hmac.compare_digest(sig["value"], signature_of(bundle_digest(manifest), key)):
-        raise BundleError(f"{man_path}: signature does not match the bundle digest (tampered bundle)")
-
-
-def sign_manifest(manifest_path: Path | str, key_path: Path | str) -> str:
-    """Seal and sign a bundle's manifest in place (atomically), after checking every file; returns the digest."""
-    manifest_path = Path(manifest_path)
-    manifest = seal_manifest(verify_bundle(manifest_path.parent))
-    key = read_key(Path(key_path))
-    digest = manifest["bundle_digest"]
-    manifest["signature"] = {"alg": SIGNATURE_ALG, "key_id": key_id(key), "value": signature_of(digest, key)}
-    _atomic_write_bytes(manifest_path, (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
-    return digest
-
-
-def new_key(path: Path) -> str:
-    """Write a fresh random key (hex, mode 0600), never over an existing file; returns its key id."""
-    key = secrets.token_bytes(MIN_KEY_BYTES)
+    if isinstance(sig, dict) and sig.get("alg") == LEGACY_SIGNATURE_ALG:
+        raise BundleError(f"{man_path}: signed with HMAC-SHA256, which this run.py no longer trusts; {RESIGN_HINT}")
+    fields = ("algorithm", "public_key_sha256", "value")
+    if (
+        not isinstance(sig, dict)
+        or sig.get("algorithm") != SIGNATURE_ALG
+        or not all(isinstance(sig.get(k), str) for k in fields)
+    ):
+        raise BundleError(
+            f"{man_path}: unsupported or malformed signature (expected {{algorithm: {SIGNATURE_ALG!r}, "
+            "public_key_sha256, value}})"
+        )
+    mine = public_key_sha256(key)
+    if sig["public_key_sha256"] != mine:
+        raise BundleError(
+            f"{man_path}: signed with key {sig['public_key_sha256'][:16]}..., not with the trusted key {mine[:16]}..."
+        )
     try:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    except FileExistsError:
-        raise BundleError(f"{path}: exists; a key is never overwritten") from None
-    with os.fdopen(fd, "w") as f:
-        f.write(key.hex() + "\n")
-    return key_id(key)
+        value = bytes.fromhex(sig["value"])
+    except ValueError:
+        value = b""
+    from cryptography.exceptions import InvalidSignature
+
+    try:
+        if len(value) != 64:
+            raise InvalidSignature
+        key.verify(value, signed_message(bundle_digest(manifest)))
+    except InvalidSignature:
+        raise BundleError(f"{man_path}: signature does not match the bundle digest (tampered bundle)") from None
 
 
 # ------------------------------------------------------------------------------------------------ outputs
@@ -356,17 +461,48 @@ def _csv_bytes(rows: list[list]) -> bytes:
     return buf.getvalue().encode()
 
 
-def check_output(path: Path, forbidden: list[Path], what: str) -> None:
-    """An output file may not be a folder, one of the input images, or a bundle file."""
-    if path.is_dir():
-        raise BundleError(f"{path}: {what} is an existing folder; give a file name")
-    real = Path(os.path.realpath(path))
-    for p in forbidden:
-        if real == Path(os.path.realpath(p)):
-            raise BundleError(f"{path}: {what} would overwrite the input {p}; choose another file")
-    parent = path.parent
-    if parent.exists() and not parent.is_dir():
-        raise BundleError(f"{path}: {parent} is not a folder")
+def _file_id(path: Path) -> tuple[int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def check_outputs(outputs: dict[str, Path | None], inputs: Iterable[tuple[str, Path]], bundle: Path) -> None:
+    """Refuse an output that would replace a file this run reads or trusts, land in the bundle, or repeat another.
+
+    Compared after resolving links and ``..`` (``os.path.realpath``) and by device and inode (a hard link to the
+    key is the key). Outside the toolkit, so this is its own small copy of ``murso_edge.io``'s rule.
+    """
+    by_path: dict[str, str] = {}
+    by_id: dict[tuple[int, int], str] = {}
+    for role, p in inputs:
+        by_path.setdefault(os.path.realpath(p), f"{role} {p}")
+        fid = _file_id(p)
+        if fid is not None:
+            by_id.setdefault(fid, f"{role} {p}")
+    named = {what: Path(path) for what, path in outputs.items() if path is not None}
+    for what, path in named.items():
+        hit = by_path.get(os.path.realpath(path)) or by_id.get(_file_id(path) or (-1, -1))
+        if hit is not None:
+            raise BundleError(f"{path}: {what} would overwrite the input {hit}; choose another file")
+    bundle_real = os.path.realpath(bundle)
+    seen: dict[str, str] = {}
+    for what, path in named.items():
+        real = os.path.realpath(path)
+        if real in seen:
+            raise BundleError(f"{path}: {what} and {seen[real]} name the same file")
+        seen[real] = what
+        if path.is_dir():
+            raise BundleError(f"{path}: {what} is an existing folder; give a file name")
+        if os.path.dirname(real) == bundle_real:
+            raise BundleError(
+                f"{path}: {what} lies inside the bundle folder, where an unlisted file makes a later --trust run "
+                "refuse the bundle; write it elsewhere"
+            )
+        if path.parent.exists() and not path.parent.is_dir():
+            raise BundleError(f"{path}: {path.parent} is not a folder")
 
 
 # ------------------------------------------------------------------------------------------------ running
@@ -393,7 +529,7 @@ def read_preprocess(data: bytes, where: Path) -> dict[str, Any]:
     """Parse and check ``preprocess.json`` (already verified against the manifest)."""
     try:
         pre = json.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError):
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
         raise BundleError(f"{where}: malformed pre-processing file (not JSON)") from None
     if not isinstance(pre, dict):
         raise BundleError(f"{where}: malformed pre-processing file (expected a JSON object)")
@@ -411,6 +547,21 @@ def read_preprocess(data: bytes, where: Path) -> dict[str, Any]:
     if pre.get("resize_method", "area") not in RESIZE_METHODS:
         raise BundleError(f"{where}: 'resize_method' must be one of {RESIZE_METHODS}, got {pre.get('resize_method')!r}")
     return pre
+
+
+def _resize_fn(bundle: Path, manifest: dict[str, Any], pre: dict[str, Any]) -> Resize | None:
+    """The bundle's own Pillow-exact resize for ``pil_bilinear`` models, from its verified bytes."""
+    if pre.get("resize_method", "area") != "pil_bilinear":
+        return None
+    if PIL_RESIZE_FILE not in manifest["files"]:
+        raise BundleError(
+            f"{bundle / PREPROCESS_FILE}: resize_method 'pil_bilinear' needs {PIL_RESIZE_FILE}, "
+            "which the manifest does not list"
+        )
+    fn = getattr(load_bundle_module(bundle, manifest, PIL_RESIZE_FILE), "pil_resize", None)
+    if not callable(fn):
+        raise BundleError(f"{bundle / PIL_RESIZE_FILE}: defines no pil_resize function")
+    return fn
 
 
 def open_session(bundle: Path, manifest: dict[str, Any], threads: int | None):
@@ -452,7 +603,7 @@ def _predict(sess, in_name: str, x: np.ndarray, path: Path) -> tuple[np.ndarray,
     return q, t
 
 
-def _image_input(p: Path, pre: dict[str, Any]) -> np.ndarray:
+def _image_input(p: Path, pre: dict[str, Any], resize_fn: Resize | None) -> np.ndarray:
     import cv2
 
     try:
@@ -461,9 +612,8 @@ def _image_input(p: Path, pre: dict[str, Any]) -> np.ndarray:
         raise BundleError(str(exc)) from None
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    return preprocess(
-        img, pre["input_width"], pre["input_height"], pre["mean"], pre["std"], pre.get("resize_method", "area")
-    )[None]
+    w, h, resize = pre["input_width"], pre["input_height"], pre.get("resize_method", "area")
+    return preprocess(img, w, h, pre["mean"], pre["std"], resize, resize_fn)[None]
 
 
 def run(
@@ -472,25 +622,29 @@ def run(
     out: Path,
     timing: Path | None = None,
     threads: int | None = None,
-    key: bytes | None = None,
+    key: Any | None = None,
     expect_digest: str | None = None,
+    trusted_key_file: Path | None = None,
 ) -> int:
-    manifest = verify_bundle(bundle, key, expect_digest)
+    manifest = verify_bundle(bundle, key, expect_digest, strict=key is not None)
     print(f"bundle digest: {bundle_digest(manifest)} ({'signature valid' if key else 'not signature-checked'})")
     files = list_images(images)
-    forbidden = [*files, *(bundle / n for n in manifest["files"]), bundle / "manifest.json"]
-    for path, what in ((out, "--out"), (timing, "--timing")):
-        if path is not None:
-            check_output(path, forbidden, what)
-    if timing is not None and Path(os.path.realpath(timing)) == Path(os.path.realpath(out)):
-        raise BundleError(f"{timing}: --timing and --out name the same file")
+    inputs = [
+        *(("bundle file", bundle / n) for n in manifest["files"]),
+        ("bundle manifest", bundle / MANIFEST),
+        ("script (this run.py)", Path(os.path.abspath(__file__))),
+        *((("trusted key", trusted_key_file),) if trusted_key_file is not None else ()),
+        *(("image", p) for p in files),
+    ]
+    check_outputs({"--out": out, "--timing": timing}, inputs, bundle)
     pre = read_preprocess(read_verified(bundle, manifest, PREPROCESS_FILE), bundle / PREPROCESS_FILE)
+    resize_fn = _resize_fn(bundle, manifest, pre)
     sess = open_session(bundle, manifest, threads)
     in_name = sess.get_inputs()[0].name
     rows, times = [], []
     for p in files:
         t0 = time.perf_counter()
-        q, t = _predict(sess, in_name, _image_input(p, pre), p)
+        q, t = _predict(sess, in_name, _image_input(p, pre, resize_fn), p)
         dt = (time.perf_counter() - t0) * 1e3
         rows.append([p.name, *(f"{v:.8f}" for v in q), *(f"{v:.6f}" for v in t)])
         times.append([p.name, f"{dt:.3f}"])
@@ -525,10 +679,11 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--timing", type=Path, help="per-image timing CSV to write")
     ap.add_argument("--threads", type=int, help="onnxruntime intra-op threads")
     ap.add_argument("--verify-only", action="store_true", help="only check the manifest, files and signature")
-    ap.add_argument("--trust", type=Path, metavar="KEY", help="require a valid signature by this key file")
+    ap.add_argument("--trust", type=Path, metavar="KEY.pub", help="require a valid signature by this public key")
     ap.add_argument("--digest", metavar="SHA256", help="require this bundle digest (as printed by a trusted run)")
-    ap.add_argument("--sign", type=Path, metavar="KEY", help="sign the bundle's manifest with this key file")
-    ap.add_argument("--new-key", type=Path, metavar="PATH", help="write a new random signing key")
+    # the HMAC-era signing options: signing moved to the host (murso-edge keygen / sign), the board only verifies
+    ap.add_argument("--sign", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--new-key", type=Path, help=argparse.SUPPRESS)
     return ap
 
 
@@ -549,24 +704,23 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 
 
 def _dispatch(a: argparse.Namespace) -> int:
-    if a.new_key is not None:
-        print(f"{a.new_key}: new key, id {new_key(a.new_key)} (keep it secret; provision it to the boards)")
-        return 0
-    if a.sign is not None:
-        print(f"{a.bundle}: signed, bundle digest {sign_manifest(a.bundle / 'manifest.json', a.sign)}")
-        return 0
+    if a.sign is not None or a.new_key is not None:
+        raise BundleError(
+            "run.py no longer signs or makes keys (a board holds only a public key): on the signing host use "
+            "'murso-edge keygen --out KEY' and 'murso-edge sign --bundle BUNDLE --key KEY'"
+        )
     if a.threads is not None and a.threads < 1:
         raise BundleError(f"--threads {a.threads}: must be >= 1")
-    key = read_key(a.trust) if a.trust is not None else None
+    key = read_public_key(a.trust) if a.trust is not None else None
     if a.verify_only:
-        man = verify_bundle(a.bundle, key, a.digest)
-        signed = "signature valid" if key else "hashes only: detects corruption, not tampering (use --trust KEY)"
-        print(f"{a.bundle}: all {len(man['files'])} files match the manifest; bundle digest {bundle_digest(man)}")
+        man = verify_bundle(a.bundle, key, a.digest, strict=True)
+        signed = "signature valid" if key else "hashes only: detects corruption, not tampering (use --trust KEY.pub)"
+        print(f"{a.bundle}: all {len(man['files'])} files match the manifest, no others; digest {bundle_digest(man)}")
         print(f"{a.bundle}: {signed}")
         return 0
     if a.images is None or a.out is None:
         raise BundleError("--images and --out are required (or use --verify-only)")
-    return run(a.bundle, a.images, a.out, a.timing, a.threads, key, a.digest)
+    return run(a.bundle, a.images, a.out, a.timing, a.threads, key, a.digest, a.trust)
 
 
 def main(argv: list[str] | None = None) -> int:
