@@ -1,9 +1,13 @@
 """Deploy bundle: in-graph decoding equals the toolkit's decoding, the board runtime reproduces the report's int8
 ESA from image files without torch, and a tampered bundle is refused."""
 
+import hashlib
 import json
+import os
+import stat
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -321,3 +325,359 @@ def test_hand_pruned_head_round_trip_torch_onnx_bundle(tiny_checkpoint, tmp_path
     )
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "s.json").read_text())["esa"] == pytest.approx(rep["int8"]["esa"], rel=1e-4)
+
+
+# ------------------------------------------------------------------------------------ signatures and bundle trust
+
+try:
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric import ed25519
+except ImportError:  # the 'sign' extra is not installed: the tests that sign skip (importorskip below)
+    serialization = ed25519 = None
+
+# independent of the runtime's constants: the context line the signature covers, written out here
+SIGNED_CONTEXT = b"murso-edge bundle digest, ed25519 v2\n"
+SITE = next(p for p in sys.path if p.endswith("site-packages") and os.path.isdir(os.path.join(p, "numpy")))
+
+
+def _raw_sha256(pub_pem: bytes) -> str:
+    key = serialization.load_pem_public_key(pub_pem)
+    raw = key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+    return hashlib.sha256(raw).hexdigest()
+
+
+def _digest_of(man: dict) -> str:
+    """The bundle digest recomputed here: sha256 of the manifest's canonical JSON without digest and signature."""
+    body = {k: v for k, v in man.items() if k not in ("bundle_digest", "signature")}
+    return "sha256:" + hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _reseal(b, changed=()):
+    """What a tamperer with write access does: rehash the changed files and recompute the digest (keeps signature)."""
+    man = json.loads((b / "manifest.json").read_text())
+    for name in changed:
+        data = (b / name).read_bytes()
+        man["files"][name] = {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+    man["bundle_digest"] = _digest_of(man)
+    (b / "manifest.json").write_text(json.dumps(man))
+    return man
+
+
+def _board(script, *args, cwd=None, pre="pass", env=None, flags=()):
+    """run.py in a subprocess; ``pre`` runs first (block a package), torch is blocked: a board has none."""
+    code = (
+        f"import sys, runpy; sys.modules['torch'] = None; {pre}; sys.argv = sys.argv[1:]; "
+        "runpy.run_path(sys.argv[0], run_name='__main__')"
+    )
+    cmd = [sys.executable, *flags, "-c", code, str(script), *map(str, args)]
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env)
+
+
+def _one_line(p, want_code=2) -> str:
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == want_code and len(lines) == 1 and lines[0].startswith("run.py: error:"), p.stderr
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def signed(bundle):
+    """A key pair from keygen and the same run exported again, signed with it (export --sign-key)."""
+    pytest.importorskip("cryptography")
+    keys = bundle / "keys"
+    keys.mkdir()
+    r = runner.invoke(app, ["keygen", "--out", str(keys / "k")])
+    assert r.exit_code == 0, r.output
+    rec = bundle / "int8" / "report.json"
+    r = runner.invoke(
+        app, ["export", "--report", str(rec), "--out", str(bundle / "signed"), "--sign-key", str(keys / "k")]
+    )
+    assert r.exit_code == 0, r.output
+    return {
+        "dir": bundle / "signed",
+        "key": keys / "k",
+        "pub": keys / "k.pub",
+        "images": bundle / "test" / "images" / "test",
+    }
+
+
+def _copy(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst, symlinks=False)
+    return dst
+
+
+def test_keygen_writes_a_0600_private_key_and_its_public_key_and_never_overwrites(tmp_path):
+    pytest.importorskip("cryptography")
+    key = tmp_path / "k"
+    r = runner.invoke(app, ["keygen", "--out", str(key)])
+    assert r.exit_code == 0, r.output
+    assert stat.S_IMODE(key.stat().st_mode) == 0o600
+    priv = serialization.load_pem_private_key(key.read_bytes(), password=None)
+    pub = serialization.load_pem_public_key((tmp_path / "k.pub").read_bytes())
+    assert isinstance(priv, ed25519.Ed25519PrivateKey) and isinstance(pub, ed25519.Ed25519PublicKey)
+    raw = serialization.Encoding.Raw, serialization.PublicFormat.Raw
+    assert priv.public_key().public_bytes(*raw) == pub.public_bytes(*raw)  # the .pub is this key's public half
+    assert _raw_sha256((tmp_path / "k.pub").read_bytes())[:16] in r.output
+    before = key.read_bytes(), (tmp_path / "k.pub").read_bytes()
+    r = runner.invoke(app, ["keygen", "--out", str(key)])
+    assert r.exit_code == 2 and "never overwritten" in r.output and r.output.count("\n") == 1
+    assert (key.read_bytes(), (tmp_path / "k.pub").read_bytes()) == before
+    assert stat.S_IMODE(key.stat().st_mode) == 0o600
+    (tmp_path / "j.pub").write_text("a public key somebody provisioned")
+    r = runner.invoke(app, ["keygen", "--out", str(tmp_path / "j")])  # only KEY.pub is there: still refused
+    assert r.exit_code == 2 and "j.pub: exists" in r.output and not (tmp_path / "j").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["j.pub", "k", "k.pub"]  # no temp file left
+
+
+def test_export_signs_the_digest_with_ed25519(signed):
+    man = json.loads((signed["dir"] / "manifest.json").read_text())
+    assert man["format_version"] == 2 and set(man["signature"]) == {"algorithm", "public_key_sha256", "value"}
+    assert man["signature"]["algorithm"] == "ed25519"
+    assert man["signature"]["public_key_sha256"] == _raw_sha256(signed["pub"].read_bytes())
+    assert man["bundle_digest"] == _digest_of(man)
+    # checked here with cryptography alone, not with the runtime's code
+    pub = serialization.load_pem_public_key(signed["pub"].read_bytes())
+    pub.verify(bytes.fromhex(man["signature"]["value"]), SIGNED_CONTEXT + man["bundle_digest"].encode())
+    for name, f in man["files"].items():
+        assert hashlib.sha256((signed["dir"] / name).read_bytes()).hexdigest() == f["sha256"]
+
+
+def test_trusted_run_verifies_with_the_public_key_and_matches_the_unsigned_run(signed, bundle, tmp_path):
+    p = _board(signed["dir"] / "run.py", "--verify-only", "--trust", signed["pub"])
+    assert p.returncode == 0 and "signature valid" in p.stdout and "no others" in p.stdout, p.stderr
+    p = _board(
+        signed["dir"] / "run.py", "--trust", signed["pub"], "--images", signed["images"], "--out", tmp_path / "s.csv"
+    )
+    assert p.returncode == 0 and "(signature valid)" in p.stdout, p.stderr
+    q = _run_board(bundle / "bundle", signed["images"], tmp_path / "u.csv")
+    assert q.returncode == 0, q.stderr
+    rows = (tmp_path / "s.csv").read_text().splitlines()
+    assert len(rows) == 12 and rows == (tmp_path / "u.csv").read_text().splitlines()
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["missing", "garbage", "public key", "legacy hmac key", "rsa key"],
+)
+def test_export_bad_sign_key_is_one_line_before_anything_is_built(tmp_path, case):
+    pytest.importorskip("cryptography")
+    key = tmp_path / "k"
+    if case == "garbage":
+        key.write_text("-----BEGIN PRIVATE KEY-----\nnot base64 at all\n-----END PRIVATE KEY-----\n")
+    elif case == "public key":
+        assert runner.invoke(app, ["keygen", "--out", str(tmp_path / "x")]).exit_code == 0
+        key = tmp_path / "x.pub"
+    elif case == "legacy hmac key":
+        key.write_text("ab" * 32 + "\n")
+    elif case == "rsa key":
+        from cryptography.hazmat.primitives.asymmetric import rsa
+
+        pem = rsa.generate_private_key(public_exponent=65537, key_size=1024).private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+        )
+        key.write_bytes(pem)
+    want = {
+        "missing": "signing key not found",
+        "garbage": "not an Ed25519 private key",
+        "public key": "a public key; signing needs the private key",
+        "legacy hmac key": "an HMAC key of the old 'run.py --new-key'",
+        "rsa key": "not an Ed25519 private key",
+    }[case]
+    # the report does not exist either: the key is read first, so its error is the one reported
+    args = ["export", "--report", str(tmp_path / "none" / "report.json"), "--out", str(tmp_path / "b")]
+    r = runner.invoke(app, [*args, "--sign-key", str(key)])
+    assert r.exit_code == 2 and want in r.output and str(key) in r.output and r.output.count("\n") == 1, r.output
+    assert not (tmp_path / "b").exists()
+
+
+def test_trust_refuses_unsigned_other_key_tampered_and_hmac_bundles(signed, bundle, tmp_path):
+    import hmac
+
+    pub, images = signed["pub"], signed["images"]
+
+    def refused(b, *extra):
+        return _one_line(_board(b / "run.py", "--verify-only", "--trust", pub, *extra))
+
+    assert "the bundle is not signed" in refused(bundle / "bundle")
+    other = _copy(signed["dir"], tmp_path / "other")
+    assert runner.invoke(app, ["keygen", "--out", str(tmp_path / "o")]).exit_code == 0
+    r = runner.invoke(app, ["sign", "--bundle", str(other), "--key", str(tmp_path / "o")])
+    assert r.exit_code == 0, r.output
+    assert "not with the trusted key" in refused(other)
+    bad_sig = _copy(signed["dir"], tmp_path / "badsig")
+    man = json.loads((bad_sig / "manifest.json").read_text())
+    v = man["signature"]["value"]
+    man["signature"]["value"] = ("1" if v[0] == "0" else "0") + v[1:]
+    (bad_sig / "manifest.json").write_text(json.dumps(man))
+    assert "signature does not match the bundle digest" in refused(bad_sig)
+    # a changed file with its hash and the digest rewritten: the hashes agree, only the signature catches it
+    edited = _copy(signed["dir"], tmp_path / "edited")
+    dec = json.loads((edited / "decoding.json").read_text())
+    dec["bins"] = 5
+    (edited / "decoding.json").write_text(json.dumps(dec))
+    _reseal(edited, ["decoding.json"])
+    assert _board(edited / "run.py", "--verify-only").returncode == 0  # hashes alone cannot tell
+    assert "signature does not match the bundle digest" in refused(edited)
+    p = _board(edited / "run.py", "--trust", pub, "--images", images, "--out", tmp_path / "e.csv")
+    assert "signature does not match" in _one_line(p) and not (tmp_path / "e.csv").exists()
+    # a bundle of the HMAC era: refused with the way to re-sign it, which then works
+    legacy = _copy(bundle / "bundle", tmp_path / "legacy")
+    man = json.loads((legacy / "manifest.json").read_text())
+    hkey = bytes(range(32))
+    value = hmac.new(hkey, b"murso-edge bundle digest v1\n" + man["bundle_digest"].encode(), hashlib.sha256).hexdigest()
+    man["signature"] = {"alg": "hmac-sha256", "key_id": "0123456789abcdef", "value": value}
+    (legacy / "manifest.json").write_text(json.dumps(man))
+    line = refused(legacy)
+    assert "HMAC-SHA256" in line and "murso-edge sign --bundle" in line and "murso-edge keygen" in line
+    r = runner.invoke(app, ["sign", "--bundle", str(legacy), "--key", str(signed["key"])])
+    assert r.exit_code == 0 and man["bundle_digest"] in r.output, r.output
+    p = _board(legacy / "run.py", "--verify-only", "--trust", pub)
+    assert p.returncode == 0 and "signature valid" in p.stdout, p.stderr
+    # the board is given the private key by mistake: refused, the board needs only the public one
+    p = _board(signed["dir"] / "run.py", "--verify-only", "--trust", signed["key"])
+    assert "a private key; the board needs only the public key" in _one_line(p)
+
+
+def test_trust_without_cryptography_is_one_line_and_plain_runs_do_not_need_it(signed, tmp_path):
+    block = "sys.modules['cryptography'] = None"
+    p = _board(signed["dir"] / "run.py", "--verify-only", "--trust", signed["pub"], pre=block)
+    assert "needs the Python package 'cryptography'" in _one_line(p)
+    p = _board(signed["dir"] / "run.py", "--images", signed["images"], "--out", tmp_path / "s.csv", pre=block)
+    assert p.returncode == 0 and len((tmp_path / "s.csv").read_text().splitlines()) == 12, p.stderr
+
+
+DROPPED = ("cv2.py", "numpy.py", "json.py", "__future__.py")
+
+
+def test_dropped_code_is_refused_by_name_and_never_imported(signed, tmp_path):
+    b = _copy(signed["dir"], tmp_path / "b")
+    marker = tmp_path / "hijacked"
+    for name in DROPPED:
+        (b / name).write_text(f"open({str(marker)!r}, 'a').write({name!r} + '\\n')\n")
+    for extra in (
+        ["--trust", signed["pub"], "--images", signed["images"], "--out", tmp_path / "t.csv"],
+        ["--verify-only"],
+    ):
+        line = _one_line(
+            subprocess.run([sys.executable, str(b / "run.py"), *map(str, extra)], capture_output=True, text=True)
+        )
+        assert all(name in line for name in DROPPED) and "not listed in the manifest" in line
+    # unsigned run, the plain invocation, even from inside the bundle folder: runs, and imports none of them
+    p = subprocess.run(
+        [sys.executable, "run.py", "--images", str(signed["images"]), "--out", str(tmp_path / "u.csv")],
+        capture_output=True,
+        text=True,
+        cwd=b,
+    )
+    assert p.returncode == 0, p.stderr
+    assert not marker.exists() and len((tmp_path / "u.csv").read_text().splitlines()) == 12
+    assert sorted(p.name for p in b.iterdir()) == sorted(
+        [*json.loads((b / "manifest.json").read_text())["files"], "manifest.json", *DROPPED]
+    )  # no __pycache__
+    assert not (tmp_path / "t.csv").exists()
+
+
+def test_out_never_replaces_the_trusted_key_or_the_script(signed, tmp_path):
+    b = _copy(signed["dir"], tmp_path / "b")
+    keys = tmp_path / "keys"
+    keys.mkdir()
+    pub = keys / "board.pub"
+    pub.write_bytes(signed["pub"].read_bytes())
+    pub.chmod(0o600)
+    (keys / "sub").mkdir()
+    (tmp_path / "link.pub").symlink_to(pub)
+    os.link(pub, tmp_path / "hard.pub")
+    before = pub.read_bytes()
+    cases = [
+        (pub, "trusted key"),
+        (tmp_path / "link.pub", "trusted key"),  # through a symbolic link
+        (keys / "sub" / ".." / "board.pub", "trusted key"),  # through '..'
+        (tmp_path / "hard.pub", "trusted key"),  # a hard link: the same inode
+        (b / "run.py", "bundle file"),
+        (b / "manifest.json", "bundle manifest"),
+        (b / "new.csv", "lies inside the bundle folder"),
+    ]
+    for out, want in cases:
+        p = _board(b / "run.py", "--trust", pub, "--images", signed["images"], "--out", out)
+        line = _one_line(p)
+        assert want in line, (out, line)
+    p = _board(b / "run.py", "--trust", pub, "--images", signed["images"], "--out", tmp_path / "s.csv", "--timing", pub)
+    assert "--timing would overwrite the input trusted key" in _one_line(p)
+    assert pub.read_bytes() == before and stat.S_IMODE(pub.stat().st_mode) == 0o600
+    assert sorted(p.name for p in b.iterdir()) == sorted(p.name for p in signed["dir"].iterdir())
+    # the trusted copy run from elsewhere protects its own file too
+    trusted = tmp_path / "opt" / "run.py"
+    trusted.parent.mkdir()
+    trusted.write_bytes((b / "run.py").read_bytes())
+    p = _board(trusted, "--bundle", b, "--images", signed["images"], "--out", trusted)
+    assert "script (this run.py)" in _one_line(p) and trusted.read_bytes() == (b / "run.py").read_bytes()
+
+
+def test_trusted_copy_runs_a_pil_resize_bundle_without_murso_edge(signed, tmp_path):
+    """A bundle fed the authors' way (pil_resize.py), signed, run by a trusted copy of run.py on a Python where
+    murso_edge cannot be imported; its poses are the ones computed here from Pillow-exact resizing."""
+    import shutil
+
+    import cv2
+    import numpy as np
+
+    from murso_edge.data.pil_resize import pil_resize
+
+    b = _copy(signed["dir"], tmp_path / "pil")
+    pre = json.loads((b / "preprocess.json").read_text())
+    pre["resize_method"] = "pil_bilinear"
+    (b / "preprocess.json").write_text(json.dumps(pre))
+    shutil.copyfile(Path(pil_resize.__code__.co_filename), b / "pil_resize.py")
+    _reseal(b, ["preprocess.json", "pil_resize.py"])
+    r = runner.invoke(app, ["sign", "--bundle", str(b), "--key", str(signed["key"])])
+    assert r.exit_code == 0, r.output
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    rng = np.random.default_rng(7)
+    frames = [rng.integers(0, 256, (75, 130), dtype=np.uint8) for _ in range(3)]  # not the input size: resized
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(imgs / f"f{i}.png"), f)
+    trusted = tmp_path / "opt" / "run.py"
+    trusted.parent.mkdir()
+    trusted.write_bytes((b / "run.py").read_bytes())
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"PYTHONPATH": SITE}
+    # -S: site-packages' .pth files (the editable install of murso_edge) are not processed; numpy & co. still are
+    probe = subprocess.run(
+        [
+            sys.executable,
+            "-S",
+            "-c",
+            "import importlib.util as u; print(u.find_spec('murso_edge'), u.find_spec('numpy') is not None)",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
+    assert probe.stdout.split() == ["None", "True"], probe
+    cmd = [sys.executable, "-S", str(trusted), "--bundle", str(b), "--trust", str(signed["pub"])]
+    p = subprocess.run(
+        [*cmd, "--images", str(imgs), "--out", str(tmp_path / "s.csv")],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
+    assert p.returncode == 0 and "signature valid" in p.stdout, p.stderr
+    # the reference: Pillow-exact resize (the toolkit's copy), x / 255, normalise, the bundle's model unoptimised
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    sess = ort.InferenceSession(str(b / "model.onnx"), opts, providers=["CPUExecutionProvider"])
+    mean, std = (np.asarray(pre[k], np.float32)[:, None, None] for k in ("mean", "std"))
+    rows = [ln.split(",") for ln in (tmp_path / "s.csv").read_text().splitlines()]
+    area = []
+    for i, f in enumerate(frames):
+        x = np.repeat((pil_resize(f, (pre["input_width"], pre["input_height"])).astype(np.float32) / 255)[None], 3, 0)
+        t, q = sess.run(["position", "quaternion"], {"image": ((x - mean) / std)[None]})
+        assert rows[i][0] == f"f{i}.png"
+        np.testing.assert_allclose([float(v) for v in rows[i][1:5]], q[0], atol=1e-7)
+        np.testing.assert_allclose([float(v) for v in rows[i][5:]], t[0], atol=1e-5)
+        a = cv2.resize(f, (pre["input_width"], pre["input_height"]), interpolation=cv2.INTER_AREA)
+        area.append(np.abs(a.astype(int) - pil_resize(f, (pre["input_width"], pre["input_height"])).astype(int)).max())
+    assert max(area) > 0  # the two resizes differ on these frames: the test would see the wrong one
