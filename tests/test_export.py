@@ -239,11 +239,53 @@ def test_unfused_residual_add_matches_hand_arithmetic():
     np.testing.assert_array_equal(c, want)
 
 
-def test_inspect_points_from_the_fused_graph_to_the_qdq_model(bundle):
+def test_inspect_points_from_the_fused_graph_to_the_qdq_model(bundle, tmp_path):
     r = runner.invoke(app, ["inspect", str(bundle / "bundle" / "model.onnx")])
-    assert r.exit_code == 2 and "model.qdq.onnx" in r.output
-    r = runner.invoke(app, ["inspect", str(bundle / "bundle" / "model.qdq.onnx"), "--target", "zu3eg"])
+    assert r.exit_code == 2 and "model.qdq.onnx" in r.output and r.output.count("\n") == 1
+    args = ["inspect", str(bundle / "bundle" / "model.qdq.onnx"), "--target", "zu3eg", "--json", str(tmp_path / "a")]
+    r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
+    a = json.loads((tmp_path / "a").read_text())
+    assert a["quantized"] and a["input_shape"] == [1, 3, 40, 64]
+    # the stem by hand: MobileNetV2's first conv, 3x3, stride 2, 3 input channels -> 20 x 32 outputs per channel
+    stem = next(x for x in a["layers"] if x["op"] == "Conv")
+    assert stem["out_shape"][2:] == [20, 32] and stem["macs"] == 20 * 32 * stem["out_shape"][1] * 3 * 3 * 3
+    # the latency line from the profile's own numbers: MACs / (int8 GMAC/s at its clock)
+    prof = yaml.safe_load((Path(__file__).resolve().parents[1] / "recipes" / "targets" / "zu3eg.yaml").read_text())
+    rate = prof["throughput"]["int8_gmacs"] * prof["clock_mhz"] / prof["throughput"]["reference_clock_mhz"]
+    assert "ESTIMATED latency on zu3eg" in r.output and f"{a['macs'] / (rate * 1e9) * 1e3:.1f} ms" in r.output
+    assert sum(x["macs"] for x in a["layers"]) == a["macs"] and sum(x["params"] for x in a["layers"]) == a["params"]
+
+
+def test_board_package_is_a_leaf():
+    """murso_edge.board imports the standard library, numpy, onnxruntime, opencv and cryptography, never the rest
+    of murso_edge (it is copied into bundles and runs where murso_edge is not installed); checked on the source."""
+    import ast
+
+    import murso_edge.board
+
+    allowed = set(sys.stdlib_module_names) | {"numpy", "onnxruntime", "cv2", "cryptography"}
+    pkg = Path(murso_edge.board.__file__).parent
+    files = sorted(pkg.glob("*.py"))
+    assert {f.name for f in files} >= {"__init__.py", "runtime.py"}
+    for f in files:
+        tree = ast.parse(f.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                assert node.level <= 1, (f.name, node.module)  # '..' would reach the rest of murso_edge
+                names = [node.module or ""] if node.level == 0 else []
+            else:
+                continue
+            for name in names:
+                top = name.split(".")[0]
+                assert name.startswith("murso_edge.board") or (top != "murso_edge" and top in allowed), (f.name, name)
+        # 'from __future__' would be looked up on sys.path before the isolation runs: a dropped __future__.py
+        assert not any(isinstance(n, ast.ImportFrom) and n.module == "__future__" for n in tree.body), f.name
+    body = ast.parse((pkg / "runtime.py").read_text()).body
+    first_imports = [n for n in body if isinstance(n, (ast.Import, ast.ImportFrom))][:2]
+    assert [a.name for n in first_imports for a in n.names] == ["sys", "os"]  # then the sys.path clean-up
 
 
 def test_fp32_bundle_names_its_portable_model(bundle, tiny_int8, tmp_path):
