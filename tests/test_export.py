@@ -415,6 +415,17 @@ def _board(script, *args, cwd=None, pre="pass", env=None, flags=()):
     return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env)
 
 
+def _inproc(capsys, bundle_dir, *args):
+    """The same runtime in this process (fast): for checks that do not depend on how Python started run.py."""
+    from types import SimpleNamespace
+
+    from murso_edge.board import runtime
+
+    code = runtime.main(["--bundle", str(bundle_dir), *map(str, args)])
+    cap = capsys.readouterr()
+    return SimpleNamespace(returncode=code, stdout=cap.out, stderr=cap.err)
+
+
 def _one_line(p, want_code=2) -> str:
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == want_code and len(lines) == 1 and lines[0].startswith("run.py: error:"), p.stderr
@@ -533,13 +544,13 @@ def test_export_bad_sign_key_is_one_line_before_anything_is_built(tmp_path, case
     assert not (tmp_path / "b").exists()
 
 
-def test_trust_refuses_unsigned_other_key_tampered_and_hmac_bundles(signed, bundle, tmp_path):
+def test_trust_refuses_unsigned_other_key_tampered_and_hmac_bundles(signed, bundle, tmp_path, capsys):
     import hmac
 
     pub, images = signed["pub"], signed["images"]
 
     def refused(b, *extra):
-        return _one_line(_board(b / "run.py", "--verify-only", "--trust", pub, *extra))
+        return _one_line(_inproc(capsys, b, "--verify-only", "--trust", pub, *extra))
 
     assert "the bundle is not signed" in refused(bundle / "bundle")
     other = _copy(signed["dir"], tmp_path / "other")
@@ -559,9 +570,9 @@ def test_trust_refuses_unsigned_other_key_tampered_and_hmac_bundles(signed, bund
     dec["bins"] = 5
     (edited / "decoding.json").write_text(json.dumps(dec))
     _reseal(edited, ["decoding.json"])
-    assert _board(edited / "run.py", "--verify-only").returncode == 0  # hashes alone cannot tell
+    assert _inproc(capsys, edited, "--verify-only").returncode == 0  # hashes alone cannot tell
     assert "signature does not match the bundle digest" in refused(edited)
-    p = _board(edited / "run.py", "--trust", pub, "--images", images, "--out", tmp_path / "e.csv")
+    p = _inproc(capsys, edited, "--trust", pub, "--images", images, "--out", tmp_path / "e.csv")
     assert "signature does not match" in _one_line(p) and not (tmp_path / "e.csv").exists()
     # a bundle of the HMAC era: refused with the way to re-sign it, which then works
     legacy = _copy(bundle / "bundle", tmp_path / "legacy")
@@ -574,10 +585,10 @@ def test_trust_refuses_unsigned_other_key_tampered_and_hmac_bundles(signed, bund
     assert "HMAC-SHA256" in line and "murso-edge sign --bundle" in line and "murso-edge keygen" in line
     r = runner.invoke(app, ["sign", "--bundle", str(legacy), "--key", str(signed["key"])])
     assert r.exit_code == 0 and man["bundle_digest"] in r.output, r.output
-    p = _board(legacy / "run.py", "--verify-only", "--trust", pub)
+    p = _inproc(capsys, legacy, "--verify-only", "--trust", pub)
     assert p.returncode == 0 and "signature valid" in p.stdout, p.stderr
     # the board is given the private key by mistake: refused, the board needs only the public one
-    p = _board(signed["dir"] / "run.py", "--verify-only", "--trust", signed["key"])
+    p = _inproc(capsys, signed["dir"], "--verify-only", "--trust", signed["key"])
     assert "a private key; the board needs only the public key" in _one_line(p)
 
 
@@ -620,7 +631,7 @@ def test_dropped_code_is_refused_by_name_and_never_imported(signed, tmp_path):
     assert not (tmp_path / "t.csv").exists()
 
 
-def test_out_never_replaces_the_trusted_key_or_the_script(signed, tmp_path):
+def test_out_never_replaces_the_trusted_key_or_the_script(signed, tmp_path, capsys):
     b = _copy(signed["dir"], tmp_path / "b")
     keys = tmp_path / "keys"
     keys.mkdir()
@@ -641,10 +652,10 @@ def test_out_never_replaces_the_trusted_key_or_the_script(signed, tmp_path):
         (b / "new.csv", "lies inside the bundle folder"),
     ]
     for out, want in cases:
-        p = _board(b / "run.py", "--trust", pub, "--images", signed["images"], "--out", out)
+        p = _inproc(capsys, b, "--trust", pub, "--images", signed["images"], "--out", out)
         line = _one_line(p)
         assert want in line, (out, line)
-    p = _board(b / "run.py", "--trust", pub, "--images", signed["images"], "--out", tmp_path / "s.csv", "--timing", pub)
+    p = _inproc(capsys, b, "--trust", pub, "--images", signed["images"], "--out", tmp_path / "s.csv", "--timing", pub)
     assert "--timing would overwrite the input trusted key" in _one_line(p)
     assert pub.read_bytes() == before and stat.S_IMODE(pub.stat().st_mode) == 0o600
     assert sorted(p.name for p in b.iterdir()) == sorted(p.name for p in signed["dir"].iterdir())
