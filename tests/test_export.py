@@ -650,6 +650,7 @@ def test_out_never_replaces_the_trusted_key_or_the_script(signed, tmp_path, caps
         (b / "run.py", "bundle file"),
         (b / "manifest.json", "bundle manifest"),
         (b / "new.csv", "lies inside the bundle folder"),
+        (b / "sub" / "new.csv", "lies inside the bundle folder"),
     ]
     for out, want in cases:
         p = _inproc(capsys, b, "--trust", pub, "--images", signed["images"], "--out", out)

@@ -496,7 +496,7 @@ def check_outputs(outputs: dict[str, Path | None], inputs: Iterable[tuple[str, P
         seen[real] = what
         if path.is_dir():
             raise BundleError(f"{path}: {what} is an existing folder; give a file name")
-        if os.path.dirname(real) == bundle_real:
+        if real.startswith(bundle_real + os.sep):
             raise BundleError(
                 f"{path}: {what} lies inside the bundle folder, where an unlisted file makes a later --trust run "
                 "refuse the bundle; write it elsewhere"
