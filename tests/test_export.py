@@ -616,6 +616,8 @@ def test_dropped_code_is_refused_by_name_and_never_imported(signed, tmp_path):
             subprocess.run([sys.executable, str(b / "run.py"), *map(str, extra)], capture_output=True, text=True)
         )
         assert all(name in line for name in DROPPED) and "not listed in the manifest" in line
+    r = runner.invoke(app, ["sign", "--bundle", str(b), "--key", str(signed["key"])])  # nor signs them in
+    assert r.exit_code == 2 and "cv2.py" in r.output and "not listed in the manifest" in r.output
     # unsigned run, the plain invocation, even from inside the bundle folder: runs, and imports none of them
     p = subprocess.run(
         [sys.executable, "run.py", "--images", str(signed["images"]), "--out", str(tmp_path / "u.csv")],
