@@ -379,7 +379,6 @@ except ImportError:  # the 'sign' extra is not installed: the tests that sign sk
 
 # independent of the runtime's constants: the context line the signature covers, written out here
 SIGNED_CONTEXT = b"murso-edge bundle digest, ed25519 v2\n"
-SITE = next(p for p in sys.path if p.endswith("site-packages") and os.path.isdir(os.path.join(p, "numpy")))
 
 
 def _raw_sha256(pub_pem: bytes) -> str:
@@ -697,7 +696,8 @@ def test_trusted_copy_runs_a_pil_resize_bundle_without_murso_edge(signed, tmp_pa
     trusted = tmp_path / "opt" / "run.py"
     trusted.parent.mkdir()
     trusted.write_bytes((b / "run.py").read_bytes())
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"PYTHONPATH": SITE}
+    site = str(Path(np.__file__).resolve().parents[1])  # numpy, onnxruntime, cv2 and cryptography live here
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"PYTHONPATH": site}
     # -S: site-packages' .pth files (the editable install of murso_edge) are not processed; numpy & co. still are
     probe = subprocess.run(
         [
