@@ -14,14 +14,14 @@ import torch
 from torchao.quantization.pt2e.quantizer import DerivedQuantizationSpec, SharedQuantizationSpec
 from torchao.quantization.pt2e.quantizer.quantizer import Q_ANNOTATION_KEY
 
+from murso_edge.compress.pow2 import best_offset, offset_errors, pow2_array, round_qdq_scales_pow2
 from murso_edge.errors import UserError
 from murso_edge.model import MobileURSONet
 from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
 from murso_edge.model.ursonet import decode_orientation, decode_position
 from murso_edge.qat.check import describe_proto, describe_qdq, is_pow2
 from murso_edge.qat.export import export_qdq, scoped_name
-from murso_edge.qat.observers import ActivationObserver, WeightObserver, end_calibration, pow2_scale_float
-from murso_edge.qat.pow2 import best_offset, round_qdq_scales_pow2
+from murso_edge.qat.observers import ActivationObserver, WeightObserver, end_calibration, pow2_scale
 from murso_edge.qat.prepare import calibrate, convert, deployable_float, prepare_qat_model
 from murso_edge.qat.quantizer import MursoQuantizer, module_path
 from murso_edge.qat.scheme import QatScheme
@@ -115,7 +115,12 @@ def test_scheme_rejects_pow2_per_channel():
 
 
 def test_pow2_rounding_of_scales():
-    assert pow2_scale_float(0.3) == 0.5 and pow2_scale_float(0.25) == 0.25 and pow2_scale_float(0.3, "nearest") == 0.25
+    # 0.3 lies between 2^-2 and 2^-1, log2 0.3 = -1.74: up -> 0.5, nearest -> 0.25; an exact 2^k stays itself
+    s = np.array([0.3, 0.25, 2.0**-20 * 1.0000001], np.float32)
+    assert pow2_array(s).tolist() == [0.5, 0.25, 2.0**-19] and pow2_array(s).dtype == np.float32
+    assert pow2_array(s, "nearest").tolist() == [0.25, 0.25, 2.0**-20]
+    # the observers' tensor rounding is the same function (QAT and its PTQ twin round alike)
+    assert pow2_scale(torch.from_numpy(s)).tolist() == [0.5, 0.25, 2.0**-19]
     assert is_pow2(np.array([0.5, 2.0**-12, 8.0])) and not is_pow2(np.array([0.5, 0.3])) and not is_pow2(np.array([]))
 
 
@@ -151,7 +156,7 @@ def _brute_force_pow2(x: np.ndarray, lo: int = -127, hi: int = 127) -> float:
 def test_pow2_mse_rule_picks_the_power_of_two_with_least_error():
     x = _outlier_data()
     best = _brute_force_pow2(x)
-    up, nearest = pow2_scale_float(5.0 / 127), pow2_scale_float(5.0 / 127, "nearest")
+    up, nearest = float(pow2_array(5.0 / 127)), float(pow2_array(5.0 / 127, "nearest"))
     assert best not in (up, nearest) and (up, nearest) == (2.0**-4, 2.0**-5)  # the case the rule exists for
     # weights: the observer measures the error on the weights themselves
     w_obs = WeightObserver(quant_min=-127, quant_max=127, dtype=torch.int8, qscheme=torch.per_tensor_symmetric,
@@ -171,7 +176,7 @@ def test_pow2_mse_rule_picks_the_power_of_two_with_least_error():
     a_obs.finish_mse()
     assert a_obs.calculate_qparams()[0].item() == best and a_obs.max_val.item() == 5.0
     # the PTQ twin's rule on the same values
-    assert 2.0 ** best_offset(x, 5.0 / 127, 0, -127, 127) * up == best
+    assert 2.0 ** best_offset(offset_errors(x, up, -127, 127)) * up == best
 
 
 def test_frozen_pow2_weight_scale_does_not_follow_weights_trained_after_the_freeze():

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-from onnx import numpy_helper
 
 from murso_edge.errors import UserError
 from murso_edge.export.artifacts import module_path
+from murso_edge.export.onnx_index import GraphIndex
 
 PARAM_OPS = ("Conv", "Gemm", "MatMul", "BatchNormalization")
 PASS_THROUGH = ("Identity",)
@@ -96,24 +96,15 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
     proto = _with_batch_one(proto)
     g = proto.graph
     shapes = _shapes(proto)
-    consts: dict[str, np.ndarray] = {i.name: numpy_helper.to_array(i) for i in g.initializer}
-    for n in g.node:
-        if n.op_type == "Constant":
-            for a in n.attribute:
-                if a.name == "value":
-                    consts[n.output[0]] = numpy_helper.to_array(a.t)
-    producer = {o: n for n in g.node for o in n.output}
+    idx = GraphIndex(g)
+    consts, producer = idx.constants(), idx.producer
 
     # alias: a tensor name -> the logical tensor it stands for (through Identity and Q->DQ pairs)
     alias: dict[str, str] = {}
     quantized_acts: set[str] = set()
     dq_weight: dict[str, tuple[str, str, str | None]] = {}  # DQ output -> (int weight, scale, zero point)
-    consumers: dict[str, int] = {}
     for n in g.node:
-        for t in n.input:
-            consumers[t] = consumers.get(t, 0) + 1
-    for n in g.node:
-        if n.op_type in FUSED_ACTIVATIONS and consumers.get(n.input[0], 0) == 1:
+        if n.op_type in FUSED_ACTIVATIONS and len(idx.users(n.input[0])) == 1:
             # runtimes fuse ReLU/Clip into the producing conv: no separate tensor is stored
             alias[n.output[0]] = alias.get(n.input[0], n.input[0])
         elif n.op_type in PASS_THROUGH:

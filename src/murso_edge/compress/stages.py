@@ -133,7 +133,7 @@ def run_ptq(cfg: PtqSettings, model: MobileURSONet, ctx: StageContext) -> StageO
         set_meta(proto, meta)
     details: dict = {"keep_float_nodes": keep}
     if cfg.power_of_two:
-        from murso_edge.qat.pow2 import round_qdq_scales_pow2
+        from murso_edge.compress.pow2 import round_qdq_scales_pow2
 
         batches = ctx.calibration_arrays(cfg.calibration.batch_size, "ptq") if cfg.pow2_rounding == "mse" else None
         proto, details["power_of_two"] = round_qdq_scales_pow2(proto, cfg.pow2_rounding, batches)

@@ -8,6 +8,7 @@ QAT graphs) records it in the node's ``metadata_props``.
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import platform
 import re
@@ -20,6 +21,7 @@ import onnx
 REPORT_JSON = "report.json"
 REPORT_MD = "report.md"
 FP32_CANDIDATE = "fp32"
+NAME_SCOPES_KEY = "pkg.torch.onnx.name_scopes"  # where the dynamo exporter records module scopes
 CANDIDATE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
@@ -79,15 +81,26 @@ def _from_node_name(node_name: str) -> str:
     return path
 
 
+def scope_module_path(node: onnx.NodeProto) -> str | None:
+    """Dynamo exporter: the innermost named module scope recorded on ``node``, None when it records none.
+
+    The record is a Python list literal of scope names, outermost first, ending with the node's own name, e.g.
+    ``"['', 'features.1', 'conv2d_1']"`` (read as a literal, not a pattern: a name may hold a quote)."""
+    for prop in node.metadata_props:
+        if prop.key == NAME_SCOPES_KEY:
+            try:
+                scopes = ast.literal_eval(prop.value)
+            except (ValueError, SyntaxError, MemoryError, RecursionError):
+                return None
+            if not isinstance(scopes, list | tuple):
+                return None
+            named = [s for s in scopes[:-1] if isinstance(s, str) and s]
+            return named[-1] if named else None
+    return None
+
+
 def module_path(node: onnx.NodeProto | str) -> str:
     """The torch module path that produced an ONNX node, for either exporter (see the module docstring)."""
     if isinstance(node, str):
         return _from_node_name(node)
-    for prop in node.metadata_props:
-        if prop.key == "pkg.torch.onnx.name_scopes":
-            # scope names, outermost first, ending with the node's own name, e.g. "['', 'features.1', 'conv2d_1']"
-            scopes = re.findall(r"'([^']*)'", prop.value)
-            named = [s for s in scopes[:-1] if s]
-            if named:
-                return named[-1]
-    return _from_node_name(node.name)
+    return scope_module_path(node) or _from_node_name(node.name)

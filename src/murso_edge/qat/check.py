@@ -21,9 +21,8 @@ from typing import Any
 
 import numpy as np
 import onnx
-from onnx import numpy_helper
 
-LAYER_OPS = ("Conv", "Gemm", "MatMul")
+from murso_edge.export.onnx_index import LAYER_OPS, GraphIndex
 
 
 def is_pow2(values: np.ndarray) -> bool:
@@ -34,27 +33,15 @@ def is_pow2(values: np.ndarray) -> bool:
     return bool(np.all(np.frexp(v)[0] == 0.5))
 
 
-def _constants(proto: onnx.ModelProto) -> dict[str, np.ndarray]:
-    out = {i.name: numpy_helper.to_array(i) for i in proto.graph.initializer}
-    for n in proto.graph.node:
-        if n.op_type == "Constant" and n.attribute and n.attribute[0].name == "value":
-            out[n.output[0]] = numpy_helper.to_array(n.attribute[0].t)
-    return out
-
-
 def describe_proto(proto: onnx.ModelProto) -> dict[str, Any]:
     """:func:`describe_qdq` on a loaded model."""
     g = proto.graph
-    consts = _constants(proto)
-    producer = {o: n for n in g.node for o in n.output}
-    consumers: dict[str, list[onnx.NodeProto]] = {}
-    for n in g.node:
-        for i in n.input:
-            consumers.setdefault(i, []).append(n)
+    idx = GraphIndex(g)
+    consts, producer = idx.constants(), idx.producer
 
     def role(n: onnx.NodeProto) -> str:
         if n.op_type == "DequantizeLinear" and n.input[0] in consts:
-            uses = consumers.get(n.output[0], [])
+            uses = idx.users(n.output[0])
             slots = {list(u.input).index(n.output[0]) for u in uses if u.op_type in LAYER_OPS}
             if consts[n.input[0]].dtype == np.int32 or slots == {2}:
                 return "bias"
@@ -91,7 +78,7 @@ def describe_proto(proto: onnx.ModelProto) -> dict[str, Any]:
             continue
         srcs = [producer.get(i) for i in n.input[:2]]
         int8 = all(s is not None and s.op_type == "DequantizeLinear" for s in srcs)
-        out_q = any(c.op_type == "QuantizeLinear" for c in consumers.get(n.output[0], []))
+        out_q = any(c.op_type == "QuantizeLinear" for c in idx.users(n.output[0]))
         layers.append({"node": n.name, "op": n.op_type, "int8": int8, "output_quantized": out_q})
         if not int8:
             float_layers.append(n.name)

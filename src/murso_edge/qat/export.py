@@ -17,16 +17,16 @@ arithmetic the converted torch model simulates. Three clean-ups make the file an
 
 from __future__ import annotations
 
-import ast
 import warnings
 from pathlib import Path
 
 import numpy as np
 import onnx
 import torch
-from onnx import numpy_helper
 
+from murso_edge.export.artifacts import scope_module_path
 from murso_edge.export.onnx_graph import INPUT_NAME, OUTPUT_NAMES, prune_unused, save_onnx_atomic, set_meta
+from murso_edge.export.onnx_index import GraphIndex
 from murso_edge.model.checkpoint import CheckpointMeta
 
 QAT_OPSET = 18  # the dynamo exporter's lowest; DequantizeLinear with int32 biases and per-axis scales needs >= 13
@@ -45,41 +45,20 @@ def scoped_name(path: str, op: str) -> str:
     return "/" + "/".join(scopes) + "/" + op
 
 
-def _module_path_of(node: onnx.NodeProto) -> str | None:
-    for p in node.metadata_props:
-        if p.key == "pkg.torch.onnx.name_scopes":
-            scopes = ast.literal_eval(p.value)
-            return scopes[-2] if len(scopes) >= 2 and scopes[-2] else None
-    return None
-
-
-def _const(proto: onnx.ModelProto, name: str) -> np.ndarray | None:
-    for init in proto.graph.initializer:
-        if init.name == name:
-            return numpy_helper.to_array(init)
-    for n in proto.graph.node:
-        if n.op_type == "Constant" and n.output[0] == name:
-            return numpy_helper.to_array(n.attribute[0].t)
-    return None
-
-
 def drop_redundant_clips(proto: onnx.ModelProto) -> int:
     """Remove ``Clip(lo, hi)`` nodes whose only consumer is a QuantizeLinear that already clips at least as tightly
     (uint8/int8 range mapped back through scale and zero point inside [lo, hi]); returns how many."""
     g = proto.graph
-    consumers: dict[str, list[onnx.NodeProto]] = {}
-    for n in g.node:
-        for i in n.input:
-            consumers.setdefault(i, []).append(n)
+    idx = GraphIndex(g)
     graph_outputs = {o.name for o in g.output}
     dropped = 0
     for clip in [n for n in g.node if n.op_type == "Clip" and len(n.input) == 3]:
-        users = consumers.get(clip.output[0], [])
+        users = idx.users(clip.output[0])
         if len(users) != 1 or users[0].op_type != "QuantizeLinear" or clip.output[0] in graph_outputs:
             continue
-        lo, hi = _const(proto, clip.input[1]), _const(proto, clip.input[2])
+        lo, hi = idx.const(clip.input[1]), idx.const(clip.input[2])
         q = users[0]
-        scale, zp = _const(proto, q.input[1]), _const(proto, q.input[2]) if len(q.input) > 2 else None
+        scale, zp = idx.const(q.input[1]), idx.const(q.input[2]) if len(q.input) > 2 else None
         if lo is None or hi is None or scale is None or zp is None or scale.size != 1:
             continue
         info = np.iinfo(zp.dtype)
@@ -100,7 +79,7 @@ def clean_qdq_proto(proto: onnx.ModelProto, meta: CheckpointMeta) -> onnx.ModelP
     used: set[str] = set()
     for n in proto.graph.node:
         if n.op_type in ("Conv", "Gemm"):
-            path = _module_path_of(n)
+            path = scope_module_path(n)
             if path:
                 name = scoped_name(path, n.op_type)
                 n.name = name if name not in used else f"{name}_{len(used)}"

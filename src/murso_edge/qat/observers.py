@@ -22,43 +22,17 @@ Why custom observers rather than torchao's defaults:
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 from torchao.quantization.pt2e import MovingAverageMinMaxObserver, MovingAveragePerChannelMinMaxObserver
 
-from murso_edge.qat.scheme import Pow2Rounding  # noqa: E402
-
-MSE_OFFSETS = (0, -1, -2, -3)  # exponents tried by the ``mse`` rule, relative to 2^ceil(log2 s)
+# the rounding rules are the PTQ rewrite's (compress/pow2.py), applied to numpy copies of scales and observed tensors
+from murso_edge.compress.pow2 import MSE_OFFSETS, Pow2Rounding, best_offset, offset_errors, pow2_array
 
 
 def pow2_scale(scale: torch.Tensor, rounding: Pow2Rounding = "up") -> torch.Tensor:
-    """Round positive scales to powers of two: ``up`` (2^ceil(log2 s), never clips the observed range, at most one
-    bit of resolution lost) or ``nearest`` in log2 (may clip up to ~29 % of the range, keeps more resolution)."""
-    e = torch.log2(scale.double())
-    e = torch.round(e) if rounding == "nearest" else torch.ceil(e - 1e-9)  # ``mse`` starts from ``up``
-    return torch.pow(2.0, e).to(scale.dtype)
-
-
-def quant_error(
-    x: torch.Tensor, scale: torch.Tensor, zero_point: torch.Tensor, quant_min: int, quant_max: int
-) -> torch.Tensor:
-    """Sum of squared fake-quantization errors of ``x`` with one per-tensor (scale, zero point)."""
-    q = torch.clamp(torch.round(x / scale) + zero_point, quant_min, quant_max)
-    return ((q - zero_point) * scale - x).double().pow(2).sum()
-
-
-def best_offset(
-    x: torch.Tensor, scale_up: torch.Tensor, min_val: torch.Tensor, quant_min: int, quant_max: int, symmetric: bool
-) -> int:
-    """The offset in :data:`MSE_OFFSETS` whose 2^k scale quantizes ``x`` with the smallest squared error."""
-    errs = []
-    for off in MSE_OFFSETS:
-        s = scale_up * 2.0**off
-        zp = _zero_point(s, min_val, quant_min, quant_max, symmetric)
-        errs.append(float(quant_error(x, s, zp, quant_min, quant_max)))
-    return MSE_OFFSETS[int(np.argmin(errs))]
+    """:func:`murso_edge.compress.pow2.pow2_array` on a tensor (same dtype and device)."""
+    return torch.from_numpy(pow2_array(scale.detach().cpu().numpy(), rounding)).to(scale.device)
 
 
 def _zero_point(s: torch.Tensor, min_val: torch.Tensor, quant_min: int, quant_max: int, symmetric: bool):
@@ -67,11 +41,17 @@ def _zero_point(s: torch.Tensor, min_val: torch.Tensor, quant_min: int, quant_ma
     return torch.clamp(torch.round(quant_min - torch.clamp(min_val, max=0.0) / s), quant_min, quant_max)
 
 
-def pow2_scale_float(scale: float, rounding: Pow2Rounding = "up") -> float:
-    """:func:`pow2_scale` for one Python float (exact: ``math.ldexp`` builds 2^k without rounding error)."""
-    e = math.log2(scale)
-    k = round(e) if rounding == "nearest" else math.ceil(e - 1e-9)
-    return math.ldexp(1.0, int(k))
+def _offset_errors(
+    x: torch.Tensor, scale_up: torch.Tensor, min_val: torch.Tensor, quant_min: int, quant_max: int, symmetric: bool
+) -> np.ndarray:
+    """:func:`murso_edge.compress.pow2.offset_errors` of a tensor, with this module's zero point for each
+    candidate scale (recomputed from the observed minimum, as :func:`_pow2_qparams` does)."""
+    s_dtype = min_val.dtype
+
+    def zero_point(s: float) -> int:
+        return int(_zero_point(torch.tensor(s, dtype=s_dtype), min_val.cpu(), quant_min, quant_max, symmetric))
+
+    return offset_errors(x.detach().cpu().numpy(), float(scale_up.reshape(-1)[0]), quant_min, quant_max, zero_point)
 
 
 def _pow2_qparams(
@@ -87,8 +67,7 @@ def _pow2_qparams(
     s = pow2_scale(scale, rounding) * 2.0**offset
     if symmetric:  # zero point stays the dtype's centre (0 for int8)
         return s, zero_point
-    zp = torch.clamp(torch.round(quant_min - torch.clamp(min_val, max=0.0) / s), quant_min, quant_max)
-    return s, zp.to(zero_point.dtype)
+    return s, _zero_point(s, min_val, quant_min, quant_max, False).to(zero_point.dtype)
 
 
 class ActivationObserver(MovingAverageMinMaxObserver):
@@ -99,7 +78,7 @@ class ActivationObserver(MovingAverageMinMaxObserver):
         self.pow2, self.pow2_rounding = pow2, pow2_rounding
         self.calibrating = True
         self.offset = 0  # chosen exponent offset of the ``mse`` rule (0 until :func:`mse_pass` ran)
-        self._mse_errs: list[float] | None = None  # accumulating during the ``mse`` calibration pass
+        self._mse_errs: np.ndarray | None = None  # accumulating during the ``mse`` calibration pass
 
     @property
     def wants_mse(self) -> bool:
@@ -131,20 +110,17 @@ class ActivationObserver(MovingAverageMinMaxObserver):
         return pow2_scale(s, "up"), sym
 
     def start_mse(self) -> None:
-        self._mse_errs = [0.0] * len(MSE_OFFSETS)
+        self._mse_errs = np.zeros(len(MSE_OFFSETS))
 
     def _accumulate_mse(self, x: torch.Tensor) -> None:
         s_up, sym = self._raw_scale_up()
-        for i, off in enumerate(MSE_OFFSETS):
-            s = s_up * 2.0**off
-            zp = _zero_point(s, self.min_val, self.quant_min, self.quant_max, sym)
-            self._mse_errs[i] += float(quant_error(x, s, zp, self.quant_min, self.quant_max))
+        self._mse_errs += _offset_errors(x, s_up, self.min_val, self.quant_min, self.quant_max, sym)
 
     def finish_mse(self) -> int:
         """Keep the offset with the smallest accumulated error; returns it."""
         errs, self._mse_errs = self._mse_errs, None
         if errs is not None:
-            self.offset = MSE_OFFSETS[int(np.argmin(errs))]
+            self.offset = best_offset(errs)
         return self.offset
 
 
@@ -172,7 +148,8 @@ class WeightObserver(MovingAverageMinMaxObserver):
             return s, zp
         offset = 0
         if self.pow2_rounding == "mse" and self.last is not None:
-            offset = best_offset(self.last, pow2_scale(s, "up"), self.min_val, self.quant_min, self.quant_max, True)
+            errs = _offset_errors(self.last, pow2_scale(s, "up"), self.min_val, self.quant_min, self.quant_max, True)
+            offset = best_offset(errs)
         return _pow2_qparams(s, zp, self.min_val, self.quant_min, self.quant_max, True, self.pow2_rounding, offset)
 
 

@@ -15,8 +15,7 @@ from typing import Literal
 import torch
 from pydantic import BaseModel, ConfigDict, model_validator
 
-# kept here (not imported from observers) so that parsing a recipe does not import torchao
-Pow2Rounding = Literal["up", "nearest", "mse"]
+from murso_edge.compress.pow2 import Pow2Rounding  # the PTQ rewrite's rules (numpy/onnx: no torchao to import)
 
 
 class QatScheme(BaseModel):

@@ -16,44 +16,69 @@ arbitrary scales; this rewrites them on the ``onnx.ModelProto``, consistently:
 - **biases** (DequantizeLinear of an int32 initializer): the scale must stay s_in' * s_w' (the accumulator's
   scale, a power of two again), so it is recomputed from the rounded input and weight scales, and the integers
   re-quantized.
+
+The rounding rules themselves (:func:`pow2_array`, and the ``mse`` rule's candidate errors :func:`offset_errors`
+/ :func:`best_offset`) are the ones QAT's observers use (``murso_edge.qat.observers``), so a PTQ twin and a QAT
+candidate of one scheme round alike. This module is numpy and onnx only: no torch, no torchao.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-from typing import Any
+from collections.abc import Callable, Iterable
+from typing import Any, Literal
 
 import numpy as np
 import onnx
 from onnx import numpy_helper
 
-from murso_edge.qat.observers import MSE_OFFSETS, Pow2Rounding
+from murso_edge.export.onnx_index import LAYER_OPS, GraphIndex
 
-LAYER_OPS = ("Conv", "Gemm", "MatMul")
-
-
-def pow2_array(scale: np.ndarray, rounding: Pow2Rounding = "up") -> np.ndarray:
-    """Round positive scales to exact powers of two (``np.ldexp`` builds them without rounding error)."""
-    e = np.log2(scale.astype(np.float64))
-    k = np.round(e) if rounding == "nearest" else np.ceil(e - 1e-9)
-    return np.ldexp(1.0, k.astype(np.int32)).astype(scale.dtype)
+Pow2Rounding = Literal["up", "nearest", "mse"]
+MSE_OFFSETS = (0, -1, -2, -3)  # exponents tried by the ``mse`` rule, relative to 2^ceil(log2 s)
 
 
-def _sq_error(x: np.ndarray, s: float, z: int, lo: int, hi: int) -> float:
+def pow2_array(scale: np.ndarray | float, rounding: Pow2Rounding = "up") -> np.ndarray:
+    """Round positive scales to exact powers of two, keeping the dtype: ``up`` (2^ceil(log2 s), never clips the
+    range the scale was made for, at most one bit of resolution lost) or ``nearest`` in log2 (may clip up to ~29 %
+    of the range, keeps more resolution); ``mse`` starts from ``up`` (its offset comes from :func:`best_offset`).
+    ``np.ldexp`` builds 2^k without rounding error.
+
+        >>> float(pow2_array(0.3)), float(pow2_array(0.3, "nearest")), float(pow2_array(0.25))
+        (0.5, 0.25, 0.25)
+    """
+    s = np.asarray(scale)
+    e = np.log2(s.astype(np.float64))
+    k = np.round(e) if rounding == "nearest" else np.ceil(e - 1e-9)  # 1e-9: an exact 2^k stays itself
+    return np.asarray(np.ldexp(1.0, k.astype(np.int32))).astype(s.dtype)
+
+
+def squared_error(x: np.ndarray, s: float, z: int, lo: int, hi: int) -> float:
+    """Sum of squared errors of quantizing ``x`` with scale ``s`` and zero point ``z`` to codes [lo, hi]."""
     q = np.clip(np.round(x / s) + z, lo, hi)
     return float(np.square((q - z) * s - x, dtype=np.float64).sum())
 
 
-def best_offset(x: np.ndarray, s_old: float, z_old: int, lo: int, hi: int) -> int:
-    """The offset in MSE_OFFSETS from 2^ceil(log2 s_old) with the smallest squared error on ``x``; an asymmetric
-    zero point follows the scale as in the rewrite (z' = round(z s / s'))."""
-    s_up = float(pow2_array(np.asarray(s_old, np.float64), "up"))
-    errs = []
-    for off in MSE_OFFSETS:
-        s = s_up * 2.0**off
-        z = int(np.clip(np.round(z_old * s_old / s), lo, hi)) if z_old else 0
-        errs.append(_sq_error(x, s, z, lo, hi))
-    return MSE_OFFSETS[int(np.argmin(errs))]
+def offset_errors(
+    x: np.ndarray, scale_up: float, lo: int, hi: int, zero_point: Callable[[float], int] | None = None
+) -> np.ndarray:
+    """The ``mse`` rule's candidates: the squared error of ``x`` at each scale ``scale_up * 2^off`` (``off`` in
+    :data:`MSE_OFFSETS`, ``scale_up`` the ``up`` rounding). ``zero_point(s)`` is the zero point that goes with a
+    candidate scale (None: 0, symmetric). Errors of several tensors or batches add up before :func:`best_offset`."""
+    out = np.empty(len(MSE_OFFSETS))
+    for i, off in enumerate(MSE_OFFSETS):
+        s = scale_up * 2.0**off
+        out[i] = squared_error(x, s, 0 if zero_point is None else zero_point(s), lo, hi)
+    return out
+
+
+def best_offset(errors: np.ndarray) -> int:
+    """The offset of :data:`MSE_OFFSETS` with the smallest error (the first of equal ones: the widest range)."""
+    return MSE_OFFSETS[int(np.argmin(errors))]
+
+
+def _scaled_zero_point(z_old: int, s_old: float, lo: int, hi: int) -> Callable[[float], int]:
+    """An asymmetric zero point follows a rounded scale so the range's lower end stays put: z' = round(z s / s')."""
+    return lambda s: int(np.clip(np.round(z_old * s_old / s), lo, hi)) if z_old else 0
 
 
 def activation_offsets(proto: onnx.ModelProto, batches: Iterable[np.ndarray]) -> dict[str, int]:
@@ -62,7 +87,8 @@ def activation_offsets(proto: onnx.ModelProto, batches: Iterable[np.ndarray]) ->
     import onnxruntime as ort
 
     g = proto.graph
-    inits = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+    idx = GraphIndex(g)
+    inits = {name: idx.const(name) for name in idx.initializers}  # scales are initializers in onnxruntime's QDQ
     groups: dict[str, list[str]] = {}  # scale initializer -> tensors quantized with it
     zp: dict[str, tuple[int, int, int]] = {}
     for n in g.node:
@@ -91,13 +117,11 @@ def activation_offsets(proto: onnx.ModelProto, batches: Iterable[np.ndarray]) ->
             s_old = float(inits[s_name])
             s_up = float(pow2_array(np.asarray(s_old, np.float64), "up"))
             z_old, lo, hi = zp[s_name]
-            for i, off in enumerate(MSE_OFFSETS):
-                s = s_up * 2.0**off
-                z = int(np.clip(np.round(z_old * s_old / s), lo, hi)) if z_old else 0
-                errs[s_name][i] += sum(_sq_error(out[t], s, z, lo, hi) for t in tensors)
+            z_of = _scaled_zero_point(z_old, s_old, lo, hi)
+            errs[s_name] += sum(offset_errors(out[t], s_up, lo, hi, z_of) for t in tensors)
     if seen == 0:
         raise ValueError("pow2 'mse' rounding needs calibration images; none were given")
-    return {k: MSE_OFFSETS[int(np.argmin(e))] for k, e in errs.items()}
+    return {k: best_offset(e) for k, e in errs.items()}
 
 
 def _bypass_identities(g: onnx.GraphProto) -> int:
@@ -119,16 +143,13 @@ def _bypass_identities(g: onnx.GraphProto) -> int:
 def _unshare_biases(g: onnx.GraphProto) -> int:
     """Give every layer its own bias DequantizeLinear: a bias shared by several layers (equal biases deduplicated by
     the quantizer) needs one scale per layer once scales are rounded. Returns how many copies were made."""
-    inits = {i.name: i for i in g.initializer}
-    consumers: dict[str, list[onnx.NodeProto]] = {}
-    for n in g.node:
-        for i in n.input:
-            consumers.setdefault(i, []).append(n)
+    idx = GraphIndex(g)
+    inits = idx.initializers
     copies = 0
     for dq in [n for n in g.node if n.op_type == "DequantizeLinear" and n.input[0] in inits]:
         if inits[dq.input[0]].data_type != onnx.TensorProto.INT32:
             continue
-        layers = [c for c in consumers.get(dq.output[0], []) if c.op_type in LAYER_OPS]
+        layers = [c for c in idx.users(dq.output[0]) if c.op_type in LAYER_OPS]
         for k, layer in enumerate(layers[1:], start=1):
             names = [f"{i}_copy{k}" for i in dq.input]
             for src, dst in zip(dq.input, names):
@@ -164,12 +185,8 @@ def round_qdq_scales_pow2(
         offsets = activation_offsets(proto, batches)
     removed = _bypass_identities(g)
     _unshare_biases(g)
-    inits = {i.name: i for i in g.initializer}
-    producer = {o: n for n in g.node for o in n.output}
-    consumers: dict[str, list[onnx.NodeProto]] = {}
-    for n in g.node:
-        for i in n.input:
-            consumers.setdefault(i, []).append(n)
+    idx = GraphIndex(g)
+    inits = idx.initializers
 
     def arr(name: str) -> np.ndarray:
         if name not in inits:
@@ -215,15 +232,17 @@ def round_qdq_scales_pow2(
             shape[axis] = -1
         real = (q_old.astype(np.float64) - z_old.reshape(shape)) * s_old.reshape(shape).astype(np.float64)
         if q_old.dtype == np.int32:
-            s_new = _bias_scale(n, consumers, producer, new_scale, arr)
+            s_new = _bias_scale(n, idx, new_scale, arr)
             n_b += 1
             lo, hi = np.iinfo(np.int32).min, np.iinfo(np.int32).max
         else:
             s_new = pow2_array(s_old, rounding)
             if rounding == "mse" and s_old.size == 1:
                 lo_w, hi_w = (-127, 127) if q_old.dtype == np.int8 else (0, 255)
-                off = best_offset(real, float(s_old), int(z_old.reshape(-1)[0]), lo_w, hi_w)
-                s_new = s_new * np.asarray(2.0**off, s_old.dtype)
+                z_w = int(z_old.reshape(-1)[0])
+                s_up = float(pow2_array(np.asarray(float(s_old), np.float64), "up"))
+                errs = offset_errors(real, s_up, lo_w, hi_w, _scaled_zero_point(z_w, float(s_old), lo_w, hi_w))
+                s_new = s_new * np.asarray(2.0 ** best_offset(errs), s_old.dtype)
             n_w += 1
             lo, hi = (-127, 127) if q_old.dtype == np.int8 else (0, 255)
         if s_new.size != s_old.size:
@@ -239,15 +258,15 @@ def round_qdq_scales_pow2(
     return proto, {**counts, "rounding": rounding}
 
 
-def _bias_scale(dq: onnx.NodeProto, consumers, producer, new_scale: dict[str, np.ndarray], arr) -> np.ndarray:
+def _bias_scale(dq: onnx.NodeProto, idx: GraphIndex, new_scale: dict[str, np.ndarray], arr) -> np.ndarray:
     """s_in' * s_w' of the one layer this bias feeds (already rounded scales)."""
-    layers = [c for c in consumers.get(dq.output[0], []) if c.op_type in LAYER_OPS]
+    layers = [c for c in idx.users(dq.output[0]) if c.op_type in LAYER_OPS]
     if len(layers) != 1:
         raise ValueError(f"bias {dq.input[0]!r} feeds {len(layers)} layers; expected exactly one")
     layer = layers[0]
     scales = []
     for inp in layer.input[:2]:
-        src = producer.get(inp)
+        src = idx.producer.get(inp)
         if src is None or src.op_type != "DequantizeLinear":
             raise ValueError(f"layer {layer.name!r} has an int32 bias but input {inp!r} is not dequantized")
         scales.append(new_scale.get(src.input[1], arr(src.input[1])))
