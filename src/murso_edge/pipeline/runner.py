@@ -23,6 +23,7 @@ import torch
 from murso_edge.compress.calibration import CalibrationSet
 from murso_edge.config import load_config
 from murso_edge.data.sources import open_dataset
+from murso_edge.distributed import join_process_group
 from murso_edge.errors import UserError
 from murso_edge.evaluate import evaluate_predictor, torch_predictor
 from murso_edge.export.artifacts import (
@@ -43,7 +44,6 @@ from murso_edge.pipeline.registry import FOLLOWER_SKIPS, stage_function
 from murso_edge.pipeline.report import REPORT_FORMAT, REPORT_VERSION, degradation, metrics_of, write_reports
 from murso_edge.runtime.ort import OrtPosePredictor, make_session
 from murso_edge.runtime.timing import time_interleaved
-from murso_edge.train.engine import join_process_group
 
 MODEL_FILE = "model.pt"
 

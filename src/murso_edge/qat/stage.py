@@ -19,14 +19,15 @@ import numpy as np
 import torch
 from pydantic import Field, model_validator
 
+from murso_edge.distributed import ranks_weight_sha256
 from murso_edge.export.artifacts import artifact_filename
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
 from murso_edge.qat.exponent_search import ExponentSearch
 from murso_edge.qat.scheme import QatScheme
-from murso_edge.train.engine import DistillSettings, ranks_weight_sha256
 from murso_edge.train.finetune import FinetuneOptim, FitSettings, after_the_end, check_end_state, finetune_model
 from murso_edge.train.keep_best import BestKeeper, KeepBest
+from murso_edge.train.losses import DistillSettings, distill_loss
 
 
 class QatSettings(FitSettings, StageSettings):
@@ -98,28 +99,30 @@ def _calibration(ctx: StageContext, cfg: QatSettings):
         yield batch
 
 
+def search_loss(settings: DistillSettings, student: MobileURSONet, teacher: MobileURSONet, batches: list[np.ndarray]):
+    """The exponent search's score of one batch: the distillation term training optimises (the same function
+    and settings, margin term included), against the teacher's outputs on ``batches`` computed once here."""
+    with torch.no_grad():
+        targets = [teacher(torch.from_numpy(np.ascontiguousarray(b, dtype=np.float32))) for b in batches]
+
+    def loss(out, i: int) -> float:
+        return float(distill_loss(settings, out, targets[i], student.config, teacher.config))
+
+    return loss
+
+
 def _search(
     cfg: QatSettings, prepared, model: MobileURSONet, ctx: StageContext, calibration: list[np.ndarray]
 ) -> dict[str, Any]:
     """The exponent search on the first ``exponent_search.images`` calibration images, scored by the stage's
     distillation loss (its defaults when distillation is off) against the float baseline."""
     from murso_edge.qat.exponent_search import search_exponents
-    from murso_edge.train.losses import distillation_loss
 
     images = np.concatenate(calibration)
     if cfg.exponent_search.images is not None:
         images = images[: cfg.exponent_search.images]
     batches = [images[i : i + 64] for i in range(0, len(images), 64)]
-    teacher = ctx.baseline
-    with torch.no_grad():
-        targets = [teacher(torch.from_numpy(np.ascontiguousarray(b, dtype=np.float32))) for b in batches]
-    d = cfg.distill or DistillSettings(pos_weight=10.0)
-
-    def loss(out, i: int) -> float:
-        t_pos, t_ori = targets[i]
-        return float(distillation_loss(out[0], out[1], t_pos, t_ori, model.config, teacher.config,
-                                       d.temperature, d.ori_weight, d.pos_weight, d.pos_loss))  # fmt: skip
-
+    loss = search_loss(cfg.distill or DistillSettings(pos_weight=10.0), model, ctx.baseline, batches)
     t0 = time.time()
     record = search_exponents(prepared, batches, loss, cfg.exponent_search)
     record["wall_s"] = round(time.time() - t0, 1)
@@ -127,6 +130,7 @@ def _search(
 
 
 def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tuple[Any, dict[str, Any]]:
+    """Prepare, calibrate and fine-tune; returns the fake-quantized model (observers frozen) and run details."""
     # torchao is imported here, not at module level: parsing a recipe must not pay for (or print warnings of) it
     from murso_edge.qat.learned import SCALE_PARAM, learned_record
     from murso_edge.qat.prepare import (
@@ -140,7 +144,6 @@ def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tupl
         prepare_qat_model,
     )
 
-    """Prepare, calibrate and fine-tune; returns the fake-quantized model (observers frozen) and run details."""
     torch.manual_seed(ctx.seed)
     np.random.seed(ctx.seed)
     t0 = time.time()

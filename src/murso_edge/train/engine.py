@@ -3,8 +3,9 @@
 ``fit`` runs the optimisation loop over an indexable stream of (image tensor, q, t) samples; everything that
 differs between the three uses comes in as arguments: the model (an ``nn.Module`` or a PT2E ``GraphModule`` whose
 forward returns ``(pos, ori)``), the optimiser, the learning-rate schedule (a pure function of images seen, so
-there is no scheduler state to save), callbacks (freeze BatchNorm statistics, freeze observers, ...), an optional
-teacher for distillation, and hooks for validation and checkpoints. The stream's sample ``i`` is a pure function
+there is no scheduler state to save), what the run is (:class:`FitRun`: head, length, batch, device), callbacks
+(freeze BatchNorm statistics, freeze observers, ...), an optional :class:`Teacher` for distillation, and hooks for
+validation and checkpoints. The stream's sample ``i`` is a pure function
 of ``i``, so a run is fully described by the number of images already seen: resuming restores weights, optimiser
 state, the counter and the torch RNG and gives the same weights as an uninterrupted run.
 """
@@ -14,16 +15,16 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
+from murso_edge.distributed import rank_shard, world
 from murso_edge.errors import UserError
 from murso_edge.model.ursonet import ModelConfig
-from murso_edge.train.losses import distillation_loss, orientation_loss_bins, position_loss
+from murso_edge.train.losses import DistillSettings, distill_loss, orientation_loss_bins, position_loss
 
 
 class Callback(Protocol):
@@ -32,20 +33,32 @@ class Callback(Protocol):
     def on_step(self, model: torch.nn.Module, images_seen: int) -> None: ...
 
 
-class DistillSettings(BaseModel):
-    """Distillation from a teacher (the unpruned / float model): KL on the orientation distribution over the
-    student's kept bins (teacher renormalised over them), L1 or L2 on the position head's raw output."""
+@dataclass(frozen=True)
+class FitRun:
+    """What a call of :func:`fit` trains and where: the student's head (losses and bins), the planned length
+    (the last validation runs there), the batch per rank, the label loss's orientation weight ``beta``, gradient
+    clipping, the data loader's seed and workers, the device and memory format, and the progress bar's label."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    head: ModelConfig
+    total_images: int
+    batch_size: int
+    beta: float = 1.0
+    grad_clip: float | None = None
+    seed: int = 0
+    workers: int = 0
+    worker_init: Callable[[int], None] | None = None
+    device: str = "cpu"
+    memory_format: torch.memory_format = torch.contiguous_format
+    progress: str = "train"
 
-    temperature: float = Field(1.0, gt=0)
-    ori_weight: float = Field(1.0, ge=0)
-    pos_weight: float = Field(1.0, ge=0)
-    pos_loss: Literal["l1", "l2"] = "l1"
-    label_weight: float = Field(1.0, ge=0)  # weight of the ordinary (label) loss beside the distillation terms
-    # keep the teacher's choice between two near-equal orientation modes (train/losses.py::mode_margin_loss); 0: off
-    margin_weight: float = Field(0.0, ge=0)
-    margin_keep: float = Field(0.5, ge=0, le=1)
+
+@dataclass(frozen=True)
+class Teacher:
+    """Distillation: the teacher (run in eval mode, no gradients), its head, and the loss settings."""
+
+    model: torch.nn.Module
+    config: ModelConfig
+    settings: DistillSettings
 
 
 @dataclass
@@ -107,59 +120,6 @@ def make_optimizer(
     return torch.optim.AdamW(groups, lr=lr)
 
 
-def world() -> tuple[int, int]:
-    """(rank, world size) of a torchrun / DistributedDataParallel run, (0, 1) otherwise."""
-    import torch.distributed as dist
-
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
-
-
-def join_process_group(cuda: bool = False) -> tuple[int, int]:
-    """Join the process group torchrun describes (``WORLD_SIZE`` > 1): nccl when ``cuda`` (one GPU per rank,
-    ``LOCAL_RANK``), gloo otherwise. Returns (rank, world size); (0, 1) outside torchrun."""
-    import os
-
-    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
-        return 0, 1
-    import torch.distributed as dist
-
-    if not dist.is_initialized():
-        if cuda:
-            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-        dist.init_process_group("nccl" if cuda else "gloo")
-    return dist.get_rank(), dist.get_world_size()
-
-
-def ranks_weight_sha256(model: torch.nn.Module) -> dict[str, Any] | None:
-    """Every rank's sha256 of its trainable weights, gathered on all ranks (a collective: every rank must call
-    it): DistributedDataParallel keeps them identical, and the record shows that it did. None outside torchrun."""
-    import hashlib
-
-    import torch.distributed as dist
-
-    rank, size = world()
-    if size <= 1:
-        return None
-    h = hashlib.sha256()
-    for v in model.parameters():
-        h.update(v.detach().cpu().contiguous().numpy().tobytes())
-    sums: list[Any] = [None] * size
-    dist.all_gather_object(sums, h.hexdigest())
-    return {"world_size": size, "backend": dist.get_backend(), "rank_weight_sha256": sums}
-
-
-def rank_shard(start: int, n_steps: int, batch_size: int, rank: int, size: int) -> list[int]:
-    """Sample indices of this rank: step k's global batch is images [start + k*B*W, start + (k+1)*B*W), and rank r
-    renders its r-th slice of B. The union over ranks is the single-process stream of a W-times larger batch."""
-    out: list[int] = []
-    for k in range(n_steps):
-        base = start + k * batch_size * size + rank * batch_size
-        out.extend(range(base, base + batch_size))
-    return out
-
-
 def crossed(before: int, after: int, every: int) -> bool:
     """True when a multiple of ``every`` lies in (before, after]: periodic work keyed on images, not steps."""
     return every > 0 and after // every > before // every
@@ -170,30 +130,18 @@ def fit(
     data: Dataset,
     optimizer: torch.optim.Optimizer,
     schedule: Callable[[int], float],
+    run: FitRun,
     *,
-    head: ModelConfig,
-    total_images: int,
-    batch_size: int,
     state: FitState | None = None,
     stop_at: int | None = None,
     callbacks: Sequence[Callback] = (),
-    teacher: torch.nn.Module | None = None,
-    teacher_config: ModelConfig | None = None,
-    distill: DistillSettings | None = None,
-    beta: float = 1.0,
-    grad_clip: float | None = None,
+    teacher: Teacher | None = None,
     hooks: FitHooks | None = None,
-    seed: int = 0,
-    workers: int = 0,
-    device: str = "cpu",
-    memory_format: torch.memory_format = torch.contiguous_format,
     train_mode: Callable[[torch.nn.Module], Any] | None = None,
-    progress: str = "train",
-    worker_init: Callable[[int], None] | None = None,
 ) -> FitState:
     """Optimise ``model`` on samples ``state.images_seen .. stop_at`` of ``data``; returns the updated state.
 
-    ``total_images`` is the planned length (the last validation runs there); ``stop_at`` ends early with a
+    ``run.total_images`` is the planned length (the last validation runs there); ``stop_at`` ends early with a
     resumable state. ``train_mode`` puts the model in training mode (``model.train()`` by default; a PT2E
     GraphModule needs torchao's ``move_exported_model_to_train``); hooks may switch to eval and must switch back
     with the same function, which is passed to them via ``FitHooks`` closures.
@@ -201,6 +149,7 @@ def fit(
     state = state or FitState()
     hooks = hooks or FitHooks()
     train_mode = train_mode or (lambda m: m.train())
+    total_images, batch_size, head, device = run.total_images, run.batch_size, run.head, run.device
     stop_at = min(total_images, stop_at or total_images)
     start = state.images_seen
     rank, size = world()
@@ -223,31 +172,31 @@ def fit(
         data,
         batch_size=batch_size,
         sampler=rank_shard(start, n_steps, batch_size, rank, size),
-        num_workers=workers,
-        worker_init_fn=worker_init if workers else None,
-        prefetch_factor=4 if workers else None,
+        num_workers=run.workers,
+        worker_init_fn=run.worker_init if run.workers else None,
+        prefetch_factor=4 if run.workers else None,
         persistent_workers=False,
         # A private generator: the loader draws a base seed when iterated, which must not advance the global RNG
         # (dropout's), or a resumed run would diverge from an uninterrupted one.
-        generator=torch.Generator().manual_seed(seed),
+        generator=torch.Generator().manual_seed(run.seed),
     )
     bins = head.orientation_bins()
     h_bins = torch.from_numpy(bins.quaternions).float().to(device) if bins is not None else None
     if teacher is not None:
-        teacher.eval()
+        teacher.model.eval()
     run_loss = {"ori": 0.0, "pos": 0.0, "distill": 0.0, "n": 0}
     t0, wall0 = time.time(), state.wall_s
     bar = tqdm(
         total=stop_at,
         initial=start,
         unit="img",
-        desc=progress,
+        desc=run.progress,
         mininterval=30 if not _tty() else 0.5,
         disable=True if rank != 0 else None,
     )
     train_mode(model)
     for x, q, t in loader:
-        x, q, t = x.to(device, memory_format=memory_format), q.to(device), t.to(device)
+        x, q, t = x.to(device, memory_format=run.memory_format), q.to(device), t.to(device)
         lr = schedule(state.images_seen)
         for g in optimizer.param_groups:
             g["lr"] = lr * g.get("lr_ratio", 1.0)
@@ -256,31 +205,17 @@ def fit(
         pos_out, ori_out = net(x)
         l_pos = position_loss(pos_out, t, head.position_encoding)
         l_ori = orientation_loss_bins(ori_out, q, t, bins, h_bins)
-        loss = beta * l_ori + l_pos
+        loss = run.beta * l_ori + l_pos
         l_dist = torch.zeros(())
-        if teacher is not None and distill is not None:
+        if teacher is not None:
             with torch.no_grad():
-                t_pos, t_ori = teacher(x)
-            l_dist = distillation_loss(
-                pos_out,
-                ori_out,
-                t_pos,
-                t_ori,
-                head,
-                teacher_config or head,
-                distill.temperature,
-                distill.ori_weight,
-                distill.pos_weight,
-                distill.pos_loss,
-                distill.margin_weight,
-                distill.margin_keep,
-                h_bins,
-            )
-            loss = distill.label_weight * loss + l_dist
+                t_out = teacher.model(x)
+            l_dist = distill_loss(teacher.settings, (pos_out, ori_out), t_out, head, teacher.config, h_bins)
+            loss = teacher.settings.label_weight * loss + l_dist
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if grad_clip:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+        if run.grad_clip:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), run.grad_clip)
         optimizer.step()
         before = state.images_seen
         state.images_seen += step_images
@@ -331,14 +266,3 @@ class FreezeBatchNorm:
             for m in model.modules():
                 if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
                     m.eval()
-
-
-class AtImages:
-    """Run ``fn(model)`` on every step from ``after_images`` on (idempotent actions such as freezing observers)."""
-
-    def __init__(self, after_images: int, fn: Callable[[torch.nn.Module], Any]) -> None:
-        self.after_images, self.fn = after_images, fn
-
-    def on_step(self, model: torch.nn.Module, images_seen: int) -> None:
-        if images_seen >= self.after_images:
-            self.fn(model)

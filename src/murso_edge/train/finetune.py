@@ -18,19 +18,14 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from murso_edge.data.augment import AugmentSpec
 from murso_edge.data.geometry import Camera
 from murso_edge.data.synthetic import SPLIT_SEEDS, SceneSpec, SyntheticDataset
+from murso_edge.distributed import ranks_weight_sha256
 from murso_edge.errors import UserError
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import StageContext, StageOutcome, StageSettings
 from murso_edge.train.average import ParamAverager, WeightAverage
-from murso_edge.train.engine import (
-    DistillSettings,
-    FitState,
-    FreezeBatchNorm,
-    fit,
-    make_optimizer,
-    ranks_weight_sha256,
-)
+from murso_edge.train.engine import FitRun, FitState, FreezeBatchNorm, Teacher, fit, make_optimizer
 from murso_edge.train.keep_best import BestKeeper, KeepBest
+from murso_edge.train.losses import DistillSettings
 
 RESERVED_SEEDS = tuple(sorted(set(SPLIT_SEEDS.values())))  # reference training stream, val, calib, test
 
@@ -193,28 +188,23 @@ def finetune_model(
     averager = ParamAverager(settings.average) if settings.average is not None else None
     if averager is not None:
         cbs.append(averager)
-    state = fit(
-        model,
-        synthetic_stream(settings, ctx),
-        opt,
-        schedule_fn(settings),
+    run = FitRun(
         head=head,
         total_images=settings.images,
         batch_size=settings.batch_size,
-        callbacks=cbs,
-        teacher=teacher,
-        teacher_config=ctx.baseline.config,
-        distill=settings.distill,
         beta=settings.beta,
         grad_clip=settings.optim.grad_clip,
         seed=ctx.seed,
         workers=settings.data.workers,
-        train_mode=train_mode,
-        progress=progress,
         worker_init=worker_init,
         device=device,
-        hooks=hooks,
+        progress=progress,
     )
+    distill = Teacher(teacher, ctx.baseline.config, settings.distill) if teacher is not None else None
+    state = fit(
+        model, synthetic_stream(settings, ctx), opt, schedule_fn(settings), run,
+        callbacks=cbs, teacher=distill, hooks=hooks, train_mode=train_mode,
+    )  # fmt: skip
     if averager is not None:
         state.average = averager.finish(model)
     if device != "cpu":

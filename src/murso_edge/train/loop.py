@@ -23,6 +23,7 @@ from murso_edge.data.augment import AugmentSpec, augment
 from murso_edge.data.geometry import Camera
 from murso_edge.data.preprocess import to_input
 from murso_edge.data.synthetic import SyntheticDataset
+from murso_edge.distributed import join_process_group, ranks_weight_sha256
 from murso_edge.errors import UserError
 from murso_edge.evaluate import evaluate_predictor
 from murso_edge.io import atomic_write
@@ -34,7 +35,7 @@ from murso_edge.model.checkpoint import (
     save_checkpoint,
 )
 from murso_edge.model.ursonet import MobileURSONet, encode_position
-from murso_edge.train.engine import FitHooks, FitState, fit, join_process_group, make_optimizer, ranks_weight_sha256
+from murso_edge.train.engine import FitHooks, FitRun, FitState, fit, make_optimizer
 from murso_edge.train.recipe import TrainRecipe
 
 
@@ -205,25 +206,20 @@ def train(
         checkpoint_every=recipe.checkpoint_every_images,
         on_log=lambda log: _write_log(out, log),
     )
-    state = fit(
-        model,
-        TrainStream.from_recipe(recipe, pre, train_base, cam),
-        opt,
-        lambda seen: lr_at(recipe, seen),
+    run = FitRun(
         head=model.config,
         total_images=recipe.total_images,
         batch_size=recipe.batch_size,
-        state=state,
-        stop_at=max_images,
         beta=recipe.beta,
         grad_clip=o.grad_clip,
-        hooks=hooks,
         seed=recipe.seed,
         workers=recipe.data.workers,
+        worker_init=worker_init,
         device=device,
         memory_format=mem,
-        worker_init=worker_init,
     )
+    stream = TrainStream.from_recipe(recipe, pre, train_base, cam)
+    state = fit(model, stream, opt, lambda seen: lr_at(recipe, seen), run, state=state, stop_at=max_images, hooks=hooks)
     if size > 1:
         meta.training = {**_training_meta(recipe, state), "distributed": ranks_weight_sha256(model)}
         if rank != 0:

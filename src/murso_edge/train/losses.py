@@ -3,8 +3,11 @@ distillation from a teacher over the student's kept bins."""
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 import torch
+from pydantic import BaseModel, ConfigDict, Field
 
 from murso_edge.model.orientation import OrientationBins, soft_targets_torch
 from murso_edge.model.ursonet import MobileURSONet, ModelConfig, decode_position
@@ -57,42 +60,61 @@ def teacher_columns(student: ModelConfig, teacher: ModelConfig) -> torch.Tensor 
     return torch.from_numpy(pos)
 
 
-def distillation_loss(
-    s_pos: torch.Tensor,
-    s_ori: torch.Tensor,
-    t_pos: torch.Tensor,
-    t_ori: torch.Tensor,
+class DistillSettings(BaseModel):
+    """Distillation from a teacher (the unpruned / float model): KL on the orientation distribution over the
+    student's kept bins (teacher renormalised over them), L1 or L2 on the position head's raw output."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    temperature: float = Field(1.0, gt=0)
+    ori_weight: float = Field(1.0, ge=0)
+    pos_weight: float = Field(1.0, ge=0)
+    pos_loss: Literal["l1", "l2"] = "l1"
+    label_weight: float = Field(1.0, ge=0)  # weight of the ordinary (label) loss beside the distillation terms
+    # keep the teacher's choice between two near-equal orientation modes (:func:`mode_margin_loss`); 0: off
+    margin_weight: float = Field(0.0, ge=0)
+    margin_keep: float = Field(0.5, ge=0, le=1)
+
+
+def distill_loss(
+    settings: DistillSettings,
+    student_out: tuple[torch.Tensor, torch.Tensor],
+    teacher_out: tuple[torch.Tensor, torch.Tensor],
     student: ModelConfig,
     teacher: ModelConfig,
-    temperature: float = 1.0,
-    ori_weight: float = 1.0,
-    pos_weight: float = 1.0,
-    pos_loss: str = "l1",
-    margin_weight: float = 0.0,
-    margin_keep: float = 0.5,
     h: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``ori_weight * T^2 * KL(teacher || student)`` over the student's bins + ``pos_weight * |pos_s - pos_t|``
-    (+ ``margin_weight *`` :func:`mode_margin_loss` on the bins ``h`` when set)."""
+    """The distillation term of ``settings``, from the (pos, ori) outputs of student and teacher: ``ori_weight *
+    T^2 * KL(teacher || student)`` over the student's bins + ``margin_weight *`` :func:`mode_margin_loss` +
+    ``pos_weight * |pos_s - pos_t|`` (L1, or L2 with ``pos_loss: l2``). ``label_weight`` is not part of it: it
+    weighs the label loss the trainer adds.
+
+    One function for every caller (the training engine optimises it, QAT's exponent search scores with it), so
+    they cannot drift apart. ``h``: the student's bin quaternions (K, 4) on the outputs' device, needed by the
+    margin term; None: built from ``student``.
+    """
+    s_pos, s_ori = student_out
+    t_pos, t_ori = teacher_out
     cols = teacher_columns(student, teacher)
     if cols is not None:
         t_ori = t_ori[:, cols.to(t_ori.device)]
     loss = torch.zeros((), device=s_ori.device)
-    if ori_weight:
+    if settings.ori_weight:
         if student.bins is None:
-            loss = loss + ori_weight * (s_ori - t_ori).abs().mean()
+            loss = loss + settings.ori_weight * (s_ori - t_ori).abs().mean()
         else:
+            temperature = settings.temperature
             tt = torch.log_softmax(t_ori.float() / temperature, dim=1)
             ss = torch.log_softmax(s_ori.float() / temperature, dim=1)
             kl = (tt.exp() * (tt - ss)).sum(dim=1).mean()
-            loss = loss + ori_weight * temperature**2 * kl
-    if margin_weight and student.bins is not None:
+            loss = loss + settings.ori_weight * temperature**2 * kl
+    if settings.margin_weight and student.bins is not None:
         if h is None:
-            raise ValueError("margin_weight needs the student's bin quaternions h")
-        loss = loss + margin_weight * mode_margin_loss(s_ori, t_ori, h, margin_keep)
-    if pos_weight:
+            h = torch.from_numpy(student.orientation_bins().quaternions).float().to(s_ori.device)  # type: ignore[union-attr]
+        loss = loss + settings.margin_weight * mode_margin_loss(s_ori, t_ori, h, settings.margin_keep)
+    if settings.pos_weight:
         d = s_pos - t_pos
-        loss = loss + pos_weight * (d.abs().mean() if pos_loss == "l1" else (d * d).mean())
+        loss = loss + settings.pos_weight * (d.abs().mean() if settings.pos_loss == "l1" else (d * d).mean())
     return loss
 
 
