@@ -286,3 +286,60 @@ def test_margin_term_on_a_regression_head_is_a_user_error(tmp_path):
     cfg = FinetuneSettings.model_validate({"images": 8, "batch_size": 4, "distill": {"margin_weight": 1.0}})
     with pytest.raises(UserError, match="distill.margin_weight"):
         finetune_model(cfg, model, ctx, model.config)
+
+
+def test_training_and_the_qat_exponent_search_score_one_distillation_loss():
+    """Both places that score distillation take the settings object: on the same batch, with the mode-margin term
+    on, the term the engine adds to its training loss (logged as ``distill`` after one step at lr 0, eval mode so
+    dropout is off) and the exponent search's score are one number. The search used to pass temperature, weights
+    and pos_loss only, dropping margin_weight / margin_keep: its score was the same loss without the margin term,
+    lower by ``margin_weight * mode_margin_loss`` (computed here on its own)."""
+    import copy
+
+    from torch.utils.data import TensorDataset
+
+    from murso_edge.model import MobileURSONet
+    from murso_edge.qat.stage import search_loss
+    from murso_edge.train.engine import FitHooks, FitRun, Teacher, fit
+    from murso_edge.train.losses import DistillSettings, distill_loss, mode_margin_loss
+
+    torch.manual_seed(0)
+    teacher = MobileURSONet(bins=4, position_encoding="uv_logz").eval()
+    with torch.no_grad():  # an untrained head is near uniform: give the teacher clear orientation modes
+        teacher.ori[1].bias.copy_(3.0 * torch.randn(teacher.ori[1].bias.shape))
+    student = copy.deepcopy(teacher)
+    with torch.no_grad():  # a student that ranks the teacher's modes the other way round
+        student.ori[1].bias.neg_()
+        student.pos[0].bias.add_(0.1)
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(4, 3, 40, 64, generator=g)
+    q = torch.nn.functional.normalize(torch.randn(4, 4, generator=g), dim=1)
+    t = torch.tensor([[0.1, -0.2, 8.0], [0.0, 0.3, 12.0], [-0.4, 0.1, 6.0], [0.2, 0.2, 15.0]])
+    settings = DistillSettings(pos_weight=10.0, margin_weight=2.0, margin_keep=0.9)
+
+    logged: dict[str, float] = {}
+
+    def validate(state, means, lr):
+        logged.update(means)
+        return {"images_seen": state.images_seen}
+
+    before = [p.detach().clone() for p in student.parameters()]
+    fit(
+        student, TensorDataset(x, q, t), torch.optim.SGD(student.parameters(), lr=0.0), lambda _: 0.0,
+        FitRun(head=student.config, total_images=4, batch_size=4), teacher=Teacher(teacher, teacher.config, settings),
+        hooks=FitHooks(validate=validate, validate_every=4), train_mode=lambda m: m.eval(),
+    )  # fmt: skip
+    assert all(torch.equal(a, b) for a, b in zip(before, student.parameters()))  # lr 0: the batch was scored as is
+    with torch.no_grad():
+        searched = search_loss(settings, student, teacher, [x.numpy()])(student(x), 0)
+    assert searched == pytest.approx(logged["distill"], rel=1e-6)
+
+    with torch.no_grad():
+        s_ori, t_ori = student(x)[1], teacher(x)[1]
+        h = torch.from_numpy(student.config.orientation_bins().quaternions).float()
+        margin = settings.margin_weight * float(mode_margin_loss(s_ori, t_ori, h, settings.margin_keep))
+        old = float(distill_loss(settings.model_copy(update={"margin_weight": 0.0}), student(x), teacher(x),
+                                 student.config, teacher.config))  # fmt: skip
+    assert margin > 0.05 * searched  # the term the old search left out is not negligible on this batch
+    assert searched == pytest.approx(old + margin, rel=1e-6)
+    print(f"distill: engine {logged['distill']:.6f} search {searched:.6f} old search {old:.6f} margin {margin:.6f}")
