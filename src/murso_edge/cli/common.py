@@ -65,7 +65,7 @@ USER_ERRNOS = frozenset(
 INPUT_OPTIONS = frozenset(
     {"model", "recipe", "checkpoint", "data", "labels", "reference", "report", "budget", "scene_from", "resume_from"}
 )
-INPUT_OPTIONS_BY_COMMAND = {"score": frozenset({"submission"})}
+INPUT_OPTIONS_BY_COMMAND = {"score": frozenset({"submission"}), "synth": frozenset({"scene_file"})}
 
 
 def fail(message: str, code: int = EXIT_USER_ERROR) -> None:
@@ -148,3 +148,13 @@ def write_json_atomic(path: Path | str, obj: Any) -> None:
     with atomic_write(path) as f:
         json.dump(obj, f, indent=2, sort_keys=False)
         f.write("\n")
+
+
+def parse_wxh(value: str, option: str, example: str = "1920x1200") -> tuple[int, int]:
+    """``--size 64x40`` -> (64, 40): width and height of an image size option; a user error naming the option
+    otherwise. Ranges are the caller's (each command knows what sizes it can render or run)."""
+    try:
+        w, h = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise UserError(f"{option} {value!r}: expected WIDTHxHEIGHT, e.g. {example}") from None
+    return w, h

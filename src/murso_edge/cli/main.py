@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from murso_edge.cli.common import user_errors, write_json_atomic
+from murso_edge.cli.common import parse_wxh, user_errors, write_json_atomic
 from murso_edge.errors import UserError
 
 app = typer.Typer(
@@ -155,7 +155,7 @@ def synth(
     seed: int = typer.Option(0, "--seed"),
     size: str = typer.Option("1920x1200", "--size", help="WxH of the images (intrinsics scaled)."),
     split: str = typer.Option("train", "--split", help="Split name: writes <split>.json and images/<split>/."),
-    recipe: Path | None = typer.Option(None, "--scene", help="YAML file of scene fields (distance range, ...)."),
+    scene_file: Path | None = typer.Option(None, "--scene", help="YAML file of scene fields (distance range, ...)."),
     scene_from: Path | None = typer.Option(None, "--scene-from", help="Use the training scene of this checkpoint."),
     ext: str = typer.Option("jpg", "--ext", help="jpg (as SPEED) or png (lossless)."),
 ) -> None:
@@ -167,15 +167,12 @@ def synth(
     from murso_edge.data.speed import write_speed_folder
     from murso_edge.data.synthetic import SceneSpec, SyntheticDataset
 
-    try:
-        w, h = (int(v) for v in size.lower().split("x"))
-    except ValueError:
-        raise UserError(f"--size {size!r}: expected WIDTHxHEIGHT, e.g. 1920x1200") from None
+    w, h = parse_wxh(size, "--size")
     if ext not in ("jpg", "png"):
         raise UserError(f"--ext {ext!r}: expected jpg or png")
-    if recipe and scene_from:
+    if scene_file and scene_from:
         raise UserError("give at most one of --scene and --scene-from")
-    scene = load_config(SceneSpec, recipe) if recipe else SceneSpec()
+    scene = load_config(SceneSpec, scene_file) if scene_file else SceneSpec()
     if scene_from:
         from murso_edge.data.sources import scene_of
         from murso_edge.model.checkpoint import load_checkpoint
@@ -200,10 +197,7 @@ def samples(
     """A picture grid of synthetic samples with the projected keypoints (for docs/)."""
     from murso_edge.data.preview import sample_grid
 
-    try:
-        w, h = (int(v) for v in size.lower().split("x"))
-    except ValueError:
-        raise UserError(f"--size {size!r}: expected WIDTHxHEIGHT, e.g. 480x300") from None
+    w, h = parse_wxh(size, "--size", "480x300")
     from murso_edge.data.synthetic import check_render_size
 
     check_render_size(w, h)
@@ -422,10 +416,7 @@ def fit_table(
     """Which Mobile-URSONet variants fit each target's L2 and OCM at int8 (weights; peak activations shown too)."""
     from murso_edge.budget.fit import variant_fit
 
-    try:
-        w, h = (int(v) for v in input_size.lower().split("x"))
-    except ValueError:
-        raise UserError(f"--input-size {input_size!r}: expected WIDTHxHEIGHT") from None
+    w, h = parse_wxh(input_size, "--input-size", "192x120")
     rows, profiles = variant_fit(w, h, targets or None)
     t = Table(title=f"int8 fit at {w}x{h} (weights = int8 + int32 bias + QDQ scales; activations 1 B)")
     cols = ("variant", "params", "int8 weights (B)", "ori head (B)", "peak act. (B)", "MACs")
