@@ -6,7 +6,19 @@ import numpy as np
 import pytest
 import torch
 
-from murso_edge.model.orientation import OrientationBins, average_quaternions, decode_soft, euler_zyx_to_quat
+from murso_edge.model.orientation import (
+    OrientationBins,
+    average_quaternions,
+    decode_soft,
+    euler_zyx_to_quat,
+    soft_targets_torch,
+)
+
+
+def _targets(bins: OrientationBins, q: np.ndarray) -> torch.Tensor:
+    """The training loss's soft targets (train/losses.py: float32 labels and bin quaternions) for unit ``q``."""
+    h = torch.from_numpy(bins.quaternions).float()
+    return soft_targets_torch(torch.from_numpy(np.asarray(q, np.float32)), h, bins.n, bins.redundant_mask_t)
 
 
 @pytest.mark.parametrize(("n", "expected"), [(8, 204), (12, 496), (16, 916)])
@@ -35,7 +47,7 @@ def test_soft_target_peaks_at_nearest_bin():
     for _ in range(20):
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
-        target = bins.soft_targets(q[None])[0].numpy()
+        target = _targets(bins, q[None])[0].numpy()
         angles = 2 * np.arccos(np.clip(np.abs(bins.quaternions @ q), 0, 1))
         angles[bins.redundant] = np.inf
         assert np.argmax(target) == np.argmin(angles)
@@ -70,7 +82,7 @@ def test_average_of_two_quaternions_20deg_apart_is_10deg_midpoint():
 def test_sign_flips_change_nothing():
     bins = OrientationBins(8)
     q = _axis_angle([1, 2, 3], 70)
-    assert torch.allclose(bins.soft_targets(q[None]), bins.soft_targets(-q[None]))
+    assert torch.allclose(_targets(bins, q[None]), _targets(bins, -q[None]))
     h = np.stack([_axis_angle([0, 1, 0], 30), _axis_angle([0, 1, 0], 50)])
     flipped = h * np.array([[1.0], [-1.0]])
     outer = lambda a: torch.from_numpy((a[:, :, None] * a[:, None, :]).reshape(2, 16))  # noqa: E731

@@ -98,13 +98,6 @@ class OrientationBins:
         h = torch.from_numpy(self.quaternions).double()
         return (h[:, :, None] * h[:, None, :]).reshape(-1, 16)
 
-    def soft_targets(self, q: np.ndarray | torch.Tensor, smoothing: float = SMOOTHING_FACTOR) -> torch.Tensor:
-        """(B, K) soft target distributions for labels ``q`` of shape (B, 4); rows sum to 1."""
-        q_t = torch.as_tensor(np.asarray(q), dtype=torch.float64).reshape(-1, 4)
-        q_t = q_t / q_t.norm(dim=1, keepdim=True)
-        h = torch.from_numpy(self.quaternions)
-        return soft_targets_torch(q_t, h, self.n, self.redundant_mask_t, smoothing).float()
-
 
 def soft_targets_torch(
     q: torch.Tensor, h: torch.Tensor, n: int, redundant: torch.Tensor, smoothing: float = SMOOTHING_FACTOR
