@@ -152,7 +152,7 @@ def test_torchrun_two_processes_gloo_end_with_identical_weights(tmp_path):
     assert d["world_size"] == 2 and d["backend"] == "gloo"
     assert len(d["rank_weight_sha256"]) == 2 and d["rank_weight_sha256"][0] == d["rank_weight_sha256"][1]
     assert meta.training["images_seen"] == 32  # 4 steps of 2 ranks x 4 images
-    from murso_edge.train.engine import rank_shard
+    from murso_edge.distributed import rank_shard
 
     shards = [rank_shard(0, 4, 4, r, 2) for r in (0, 1)]
     assert sorted(shards[0] + shards[1]) == list(range(32)) and not set(shards[0]) & set(shards[1])

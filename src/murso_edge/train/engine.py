@@ -5,9 +5,9 @@ differs between the three uses comes in as arguments: the model (an ``nn.Module`
 forward returns ``(pos, ori)``), the optimiser, the learning-rate schedule (a pure function of images seen, so
 there is no scheduler state to save), what the run is (:class:`FitRun`: head, length, batch, device), callbacks
 (freeze BatchNorm statistics, freeze observers, ...), an optional :class:`Teacher` for distillation, and hooks for
-validation and checkpoints. The stream's sample ``i`` is a pure function
-of ``i``, so a run is fully described by the number of images already seen: resuming restores weights, optimiser
-state, the counter and the torch RNG and gives the same weights as an uninterrupted run.
+validation and checkpoints. The stream's sample ``i`` is a pure function of ``i``, so a run is fully described by
+the number of images already seen: resuming restores weights, optimiser state, the counter and the torch RNG and
+gives the same weights as an uninterrupted run.
 """
 
 from __future__ import annotations
