@@ -114,6 +114,9 @@ def evaluate(
     json_out: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON here."),
     submission: Path | None = typer.Option(None, "--submission", help="Write a Kelvins submission CSV here."),
     speedplus_floors: bool = typer.Option(False, "--speedplus-floors", help="Zero errors below SPEED+ precision."),
+    scene: str | None = typer.Option(
+        None, "--scene", help="Synthetic: render this scene preset or YAML file (and its seed) instead of the model's."
+    ),
 ) -> None:
     """ESA score of a model on a labelled split: e_t (m, relative), e_q (deg), ESA, by distance."""
     from murso_edge.data.sources import open_dataset
@@ -131,8 +134,11 @@ def evaluate(
     for target in (json_out, submission):  # refuse a bad output path before the evaluation, not after it
         if target is not None:
             guard_output_file(target, [model, data])
+    preset = _eval_scene(scene, data)
     predict, meta = open_predictor(model, expect_bins=bins if bins is not None else "any")
-    ds = open_dataset(data, split, meta, n, seed)
+    if preset is not None:  # the preset's own seed (a shift set) unless --seed; else the split's
+        seed = seed if seed is not None else preset.seed
+    ds = open_dataset(data, split, meta, n, seed) if preset is None else _scene_dataset(preset, split, meta, n, seed)
     preds = predict_dataset(predict, ds, meta.preprocessing, batch_size, progress="evaluate")
     if submission is not None:
         write_submission(submission, list(preds["names"]), preds["q_pred"], preds["t_pred"])
@@ -144,7 +150,33 @@ def evaluate(
     if json_out is not None:
         from murso_edge.metrics import summary
 
-        write_json_atomic(json_out, {"model": str(model), "data": data, "split": split, "seed": seed, **summary(res)})
+        extra = {"scene": preset.name} if preset is not None else {}
+        doc = {"model": str(model), "data": data, "split": split, "seed": seed, **extra, **summary(res)}
+        write_json_atomic(json_out, doc)
+
+
+def _eval_scene(scene: str | None, data: str):
+    """``evaluate --scene``: the resolved preset (checked before the model is loaded), or None."""
+    if scene is None:
+        return None
+    if data != "synthetic":
+        raise UserError(f"--scene {scene!r}: only with --data synthetic")
+    from murso_edge.data.scenes import load_scene
+
+    return load_scene(scene)
+
+
+def _scene_dataset(preset, split: str, meta, n: int | None, seed: int | None):
+    """A synthetic split rendered with ``preset``'s scene at the model's input size."""
+    from murso_edge.data.geometry import Camera
+    from murso_edge.data.sources import DEFAULT_SYNTHETIC_IMAGES
+    from murso_edge.data.synthetic import SPLIT_SEEDS, SyntheticDataset
+
+    if seed is None and split not in SPLIT_SEEDS:
+        raise UserError(f"--split {split!r}: unknown synthetic split (expected one of {', '.join(SPLIT_SEEDS)})")
+    cam = Camera.speed().resized(meta.preprocessing.input_width, meta.preprocessing.input_height)
+    images = n or DEFAULT_SYNTHETIC_IMAGES
+    return SyntheticDataset(SPLIT_SEEDS[split] if seed is None else seed, images, cam, preset.scene)
 
 
 @app.command()
@@ -155,15 +187,15 @@ def synth(
     seed: int = typer.Option(0, "--seed"),
     size: str = typer.Option("1920x1200", "--size", help="WxH of the images (intrinsics scaled)."),
     split: str = typer.Option("train", "--split", help="Split name: writes <split>.json and images/<split>/."),
-    recipe: Path | None = typer.Option(None, "--scene", help="YAML file of scene fields (distance range, ...)."),
+    recipe: Path | None = typer.Option(None, "--scene", help="Scene preset name (v1, broad, ...) or YAML file."),
     scene_from: Path | None = typer.Option(None, "--scene-from", help="Use the training scene of this checkpoint."),
     ext: str = typer.Option("jpg", "--ext", help="jpg (as SPEED) or png (lossless)."),
 ) -> None:
     """Render a synthetic Tango data set in SPEED's format (readable by the SPEED reader)."""
     from tqdm import tqdm
 
-    from murso_edge.config import load_config
     from murso_edge.data.geometry import Camera
+    from murso_edge.data.scenes import load_scene
     from murso_edge.data.speed import write_speed_folder
     from murso_edge.data.synthetic import SceneSpec, SyntheticDataset
 
@@ -175,7 +207,7 @@ def synth(
         raise UserError(f"--ext {ext!r}: expected jpg or png")
     if recipe and scene_from:
         raise UserError("give at most one of --scene and --scene-from")
-    scene = load_config(SceneSpec, recipe) if recipe else SceneSpec()
+    scene = load_scene(recipe).scene if recipe else SceneSpec()
     if scene_from:
         from murso_edge.data.sources import scene_of
         from murso_edge.model.checkpoint import load_checkpoint
@@ -192,10 +224,11 @@ def synth(
 @user_errors
 def samples(
     out: Path = typer.Option(Path("docs/synthetic-samples.png"), "--out"),
-    seed: int = typer.Option(3, "--seed"),
+    seed: int | None = typer.Option(None, "--seed", help="Split seed (default: the preset's own, else 3)."),
     rows: int = typer.Option(3, "--rows"),
     cols: int = typer.Option(4, "--cols"),
     size: str = typer.Option("480x300", "--size"),
+    scene: str | None = typer.Option(None, "--scene", help="Scene preset name (v1, broad, shift-*) or YAML file."),
 ) -> None:
     """A picture grid of synthetic samples with the projected keypoints (for docs/)."""
     from murso_edge.data.preview import sample_grid
@@ -207,7 +240,14 @@ def samples(
     from murso_edge.data.synthetic import check_render_size
 
     check_render_size(w, h)
-    sample_grid(out, seed, rows, cols, w, h)
+    preset = None
+    if scene is not None:
+        from murso_edge.data.scenes import load_scene
+
+        preset = load_scene(scene)
+    if seed is None:
+        seed = preset.seed if preset is not None and preset.seed is not None else 3
+    sample_grid(out, seed, rows, cols, w, h, preset.scene if preset is not None else None)
     console.print(f"wrote {out}")
 
 

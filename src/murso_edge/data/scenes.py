@@ -48,7 +48,7 @@ def _is_file_arg(arg: str) -> bool:
     return arg.endswith((".yaml", ".yml")) or "/" in arg or Path(arg).is_file()
 
 
-def _raw(arg: str, chain: tuple[str, ...] = ()) -> tuple[dict[str, Any], _PresetMeta, Path]:
+def _raw(arg: str, chain: tuple[str, ...] = (), what: str = "--scene") -> tuple[dict[str, Any], _PresetMeta, Path]:
     """The merged field mapping of a preset name or file (its ``base`` chain resolved), its meta, its path."""
     from murso_edge.config import _format_validation, read_yaml
 
@@ -57,10 +57,8 @@ def _raw(arg: str, chain: tuple[str, ...] = ()) -> tuple[dict[str, Any], _Preset
     else:
         path = PRESET_DIR / f"{arg}.yaml"
         if not path.is_file():
-            raise UserError(
-                f"--scene {arg!r}: unknown scene preset (expected one of {', '.join(preset_names())}, "
-                "or a YAML file of scene fields)"
-            )
+            names = ", ".join(preset_names())
+            raise UserError(f"{what} {arg!r}: unknown scene preset (expected one of {names}, or a YAML file)")
     data = read_yaml(path)
     try:
         meta = _PresetMeta.model_validate({k: data[k] for k in _META if k in data})
@@ -70,18 +68,24 @@ def _raw(arg: str, chain: tuple[str, ...] = ()) -> tuple[dict[str, Any], _Preset
     if meta.base:
         if meta.base in chain:
             raise UserError(f"{path}: field 'base': {meta.base!r} refers back to itself")
-        base_fields, _, _ = _raw(meta.base, (*chain, arg))
+        base_fields, _, _ = _raw(meta.base, (*chain, arg), f"{path}: field 'base':")
         fields = {**base_fields, **fields}
     return fields, meta, path
 
 
-def load_scene(arg: str | Path) -> ScenePreset:
-    """Resolve ``--scene NAME|FILE`` to a :class:`ScenePreset`, or raise a one-line :class:`UserError`."""
+def load_scene(arg: str | Path, what: str = "--scene", base_dir: Path | None = None) -> ScenePreset:
+    """Resolve ``--scene NAME|FILE`` to a :class:`ScenePreset`, or raise a one-line :class:`UserError`.
+
+    ``what`` names the option or field in the error; a relative file path is taken from ``base_dir`` if given
+    (a recipe's own folder, as for its other paths).
+    """
     from murso_edge.config import _format_validation
     from murso_edge.data.synthetic import SceneSpec
 
     arg = str(arg)
-    fields, meta, path = _raw(arg)
+    if base_dir is not None and _is_file_arg(arg) and not Path(arg).is_absolute():
+        arg = str(Path(base_dir) / arg)
+    fields, meta, path = _raw(arg, (), what)
     try:
         scene = SceneSpec.model_validate(fields)
     except ValidationError as err:
@@ -90,11 +94,11 @@ def load_scene(arg: str | Path) -> ScenePreset:
     return ScenePreset(name, meta.description, meta.seed, scene, path)
 
 
-def preset_fields(name: str) -> dict[str, Any]:
+def preset_fields(name: str, base_dir: Path | None = None) -> dict[str, Any]:
     """The fields of a preset, for ``scene: NAME`` inside a recipe (errors become the recipe's field error)."""
     if not isinstance(name, str):
         raise ValueError(f"preset: expected a scene preset name, got {type(name).__name__}")
     try:
-        return load_scene(name).scene.model_dump()
+        return load_scene(name, "scene", base_dir).scene.model_dump()
     except UserError as err:
         raise ValueError(str(err)) from None

@@ -30,7 +30,7 @@ from typing import Any, Literal
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 
 from murso_edge.data import background, optics, sensor
 from murso_edge.data.geometry import TANGO_KEYPOINTS, Camera, project, quat_to_matrix
@@ -131,17 +131,16 @@ class SceneSpec(BaseModel):
 
     @model_validator(mode="before")
     @classmethod
-    def _preset(cls, data: Any) -> Any:
+    def _preset(cls, data: Any, info: ValidationInfo) -> Any:
         """A preset name (``scene: broad``) or ``{preset: broad, <overrides>}`` becomes the preset's fields."""
-        if isinstance(data, str):
+        if isinstance(data, str) or (isinstance(data, dict) and "preset" in data):
             from murso_edge.data.scenes import preset_fields
 
-            return preset_fields(data)
-        if isinstance(data, dict) and "preset" in data:
-            from murso_edge.data.scenes import preset_fields
-
+            base_dir = (info.context or {}).get("base_dir")
+            if isinstance(data, str):
+                return preset_fields(data, base_dir)
             rest = {k: v for k, v in data.items() if k != "preset"}
-            return {**preset_fields(data["preset"]), **rest}
+            return {**preset_fields(data["preset"], base_dir), **rest}
         return data
 
     @model_validator(mode="after")
