@@ -101,6 +101,12 @@ class FaceTexture:
     gap_gain: float = 1.8
 
 
+def ggx_distribution(nh: np.ndarray | float, roughness: float) -> np.ndarray | float:
+    """GGX / Trowbridge-Reitz normal distribution D(n.h) with alpha = roughness^2 (Disney / UE4 convention)."""
+    a2 = roughness**4
+    return a2 / (np.pi * (nh * nh * (a2 - 1.0) + 1.0) ** 2)
+
+
 def reflect(
     n: np.ndarray,
     view: np.ndarray,
@@ -125,8 +131,7 @@ def reflect(
         half = half / (np.linalg.norm(half) + 1e-12)
         nh = np.clip(n @ half, 0.0, 1.0)
         if mat.model == "ggx":
-            a2 = mat.roughness**4  # alpha = roughness^2 (Disney / UE4 convention)
-            d = a2 / (np.pi * (nh * nh * (a2 - 1.0) + 1.0) ** 2)
+            d = ggx_distribution(nh, mat.roughness)
             k = (mat.roughness + 1.0) ** 2 / 8.0
             g = (nl / (nl * (1 - k) + k)) * (nv / (nv * (1 - k) + k))
             vh = float(np.clip(view @ half, 0.0, 1.0))

@@ -342,10 +342,12 @@ def render(
     mask = np.zeros((h, w), np.uint8)
     lights = [(sun, sun_i)]
     if earth_i > 0:
-        if earth_dir is None:  # the Earth out of the frame: somewhere behind the target
-            earth_dir = streams["light"].normal(size=3)
-            earth_dir[2] = abs(earth_dir[2])
-            earth_dir /= np.linalg.norm(earth_dir)
+        if earth_dir is None:  # the Earth out of the frame: anywhere but inside the field of view (+z within 25 deg)
+            while True:
+                earth_dir = streams["light"].normal(size=3)
+                earth_dir /= np.linalg.norm(earth_dir)
+                if earth_dir[2] < np.cos(np.deg2rad(25.0)):
+                    break
         lights.append((earth_dir, earth_i * 0.5 * (1.0 - float(sun @ earth_dir))))  # the Earth's lit phase
     simple = sun_i == 1.0 and earth_i == 0.0  # v1's scalar Blinn-Phong applies exactly
 
