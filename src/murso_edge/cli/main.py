@@ -229,6 +229,7 @@ def samples(
     cols: int = typer.Option(4, "--cols"),
     size: str = typer.Option("480x300", "--size"),
     scene: str | None = typer.Option(None, "--scene", help="Scene preset name (v1, broad, shift-*) or YAML file."),
+    colors: int | None = typer.Option(None, "--colors", min=2, max=256, help="Palette PNG of this many colours."),
 ) -> None:
     """A picture grid of synthetic samples with the projected keypoints (for docs/)."""
     from murso_edge.data.preview import sample_grid
@@ -247,7 +248,7 @@ def samples(
         preset = load_scene(scene)
     if seed is None:
         seed = preset.seed if preset is not None and preset.seed is not None else 3
-    sample_grid(out, seed, rows, cols, w, h, preset.scene if preset is not None else None)
+    sample_grid(out, seed, rows, cols, w, h, preset.scene if preset is not None else None, colors)
     console.print(f"wrote {out}")
 
 

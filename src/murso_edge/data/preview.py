@@ -12,8 +12,16 @@ from murso_edge.data.synthetic import SceneSpec, SyntheticDataset
 
 
 def sample_grid(
-    out: Path, seed: int, rows: int, cols: int, width: int, height: int, scene: SceneSpec | None = None
+    out: Path,
+    seed: int,
+    rows: int,
+    cols: int,
+    width: int,
+    height: int,
+    scene: SceneSpec | None = None,
+    colors: int | None = None,
 ) -> Path:
+    """Write the grid to ``out``; ``colors``: a palette PNG of that many colours (docs/ pictures stay small)."""
     cam = Camera.speed().resized(width, height)
     ds = SyntheticDataset(seed, rows * cols, cam, scene)
     tiles = []
@@ -21,11 +29,32 @@ def sample_grid(
         s = ds[i]
         tile = cv2.cvtColor(s.image, cv2.COLOR_GRAY2BGR)
         for u, v in project(TANGO_KEYPOINTS, s.q, s.t, cam):
-            cv2.circle(tile, (int(round(u)), int(round(v))), 2, (0, 200, 255), -1, cv2.LINE_AA)
+            cv2.circle(tile, (int(round(u)), int(round(v))), 2, KEYPOINT_BGR, -1, cv2.LINE_AA)
         label = f"z={s.t[2]:.1f} m"
         cv2.putText(tile, label, (6, height - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
         tiles.append(tile)
     grid = np.vstack([np.hstack(tiles[r * cols : (r + 1) * cols]) for r in range(rows)])
     out.parent.mkdir(parents=True, exist_ok=True)
+    if colors:
+        _save_palette(out, grid, colors)
+        return out
     cv2.imwrite(str(out), grid)
     return out
+
+
+KEYPOINT_BGR = (0, 200, 255)
+
+
+def _save_palette(out: Path, grid: np.ndarray, colors: int) -> None:
+    """A palette PNG: ``colors - 1`` evenly spaced grey levels for the images, one colour for the keypoints."""
+    from PIL import Image  # matplotlib's dependency
+
+    levels = colors - 1
+    b, g, r = (grid[..., i].astype(np.int32) for i in range(3))
+    grey = (g * (levels - 1) + 127) // 255
+    index = np.where((b == g) & (g == r), grey, levels).astype(np.uint8)
+    ramp = np.linspace(0, 255, levels).round().astype(np.uint8)
+    palette = np.concatenate([np.repeat(ramp[:, None], 3, axis=1).ravel(), np.array(KEYPOINT_BGR[::-1], np.uint8)])
+    img = Image.fromarray(index, mode="P")
+    img.putpalette(palette.tolist())
+    img.save(out, optimize=True)
