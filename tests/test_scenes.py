@@ -111,6 +111,7 @@ def test_presets_load_and_shift_sets_have_their_own_seeds():
     assert None not in seeds and len(set(seeds)) == len(seeds)
     assert not set(seeds) & set(SPLIT_SEEDS.values()) and 20 not in seeds  # not a split, not broad's train stream
     broad = load_scene("broad").scene
+    assert len({broad, load_scene("broad").scene, SceneSpec()}) == 2  # hashable (frozen), by value
     for n in names:
         p = load_scene(n)
         assert p.description and (n == "v1" or p.scene != load_scene("v1").scene)

@@ -143,6 +143,9 @@ class SceneSpec(BaseModel):
             return {**preset_fields(data["preset"], base_dir), **rest}
         return data
 
+    def __hash__(self) -> int:  # frozen and hashable as before, although two fields are mappings
+        return hash(self.model_dump_json())
+
     @model_validator(mode="after")
     def _ranges(self) -> SceneSpec:
         for name, value in self:
