@@ -29,7 +29,7 @@ def sample_grid(
         s = ds[i]
         tile = cv2.cvtColor(s.image, cv2.COLOR_GRAY2BGR)
         for u, v in project(TANGO_KEYPOINTS, s.q, s.t, cam):
-            cv2.circle(tile, (int(round(u)), int(round(v))), 2, KEYPOINT_BGR, -1, cv2.LINE_AA)
+            cv2.circle(tile, (int(round(u)), int(round(v))), max(1, width // 200), KEYPOINT_BGR, -1, cv2.LINE_AA)
         label = f"z={s.t[2]:.1f} m"
         cv2.putText(tile, label, (6, height - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
         tiles.append(tile)
@@ -52,7 +52,8 @@ def _save_palette(out: Path, grid: np.ndarray, colors: int) -> None:
     levels = colors - 1
     b, g, r = (grid[..., i].astype(np.int32) for i in range(3))
     grey = (g * (levels - 1) + 127) // 255
-    index = np.where((b == g) & (g == r), grey, levels).astype(np.uint8)
+    coloured = np.maximum(np.maximum(b, g), r) - np.minimum(np.minimum(b, g), r) > 100  # the dots, not their rims
+    index = np.where(coloured, levels, grey).astype(np.uint8)
     ramp = np.linspace(0, 255, levels).round().astype(np.uint8)
     palette = np.concatenate([np.repeat(ramp[:, None], 3, axis=1).ravel(), np.array(KEYPOINT_BGR[::-1], np.uint8)])
     img = Image.fromarray(index, mode="P")
