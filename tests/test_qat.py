@@ -306,7 +306,7 @@ def _ptq_model(tmp_path, per_channel: bool, keep_float: list[str]):
     from onnxruntime.quantization import CalibrationDataReader
 
     from murso_edge.compress.ptq import quantize_int8
-    from murso_edge.compress.recipe import QuantizeSettings
+    from murso_edge.compress.recipe_v1 import QuantizeSettings
     from murso_edge.export.onnx_graph import export_onnx, prune_unused, save_onnx_atomic
 
     torch.manual_seed(3)

@@ -9,6 +9,7 @@ from murso_edge.errors import UserError
 from murso_edge.export.onnx_graph import export_onnx
 from murso_edge.model import VARIANTS, MobileURSONet, count_parameters
 from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
+from murso_edge.precision import INT8
 
 MIN_SIDE, MAX_SIDE = 32, 4096  # MobileNet-v2 downsamples 32x; larger inputs are far beyond any Zynq target
 
@@ -33,7 +34,7 @@ def variant_fit(width: int, height: int, targets: list[str] | None = None) -> tu
                 "head_fits_l2": head_bytes <= p.l2_bytes,
                 "head_fits_ocm": head_bytes <= p.ocm_bytes,
                 "activations_fit_l2": act <= p.l2_bytes,
-                "est_latency_ms_int8": p.estimate_latency_ms(rep.macs, "int8"),
+                "est_latency_ms_int8": p.estimate_latency_ms(rep.macs, INT8),
             }
         rows.append(
             {

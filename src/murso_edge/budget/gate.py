@@ -21,6 +21,7 @@ from murso_edge.budget.targets import TargetProfile
 from murso_edge.config import load_config
 from murso_edge.errors import UserError
 from murso_edge.io import atomic_write
+from murso_edge.precision import INT8, Precision
 
 Limit = float | int | str | None
 
@@ -203,16 +204,33 @@ def verify_measurement(report_path: Path, rep: dict[str, Any], cand: dict[str, A
     return {"esa_rel": (got["esa"] - base["esa"]) / base["esa"], "esa_abs": got["esa"] - base["esa"]}
 
 
+def candidate_precision(rep: dict[str, Any], path: Path, name: str) -> Precision:
+    """The typed precision the report declares for candidate ``name`` (report v1: its one int8 candidate)."""
+    if rep.get("format_version") != 2:
+        return INT8
+    try:
+        return Precision.of_candidate(rep["candidates"][name])
+    except ValueError as exc:
+        raise UserError(f"{path}: malformed report: field 'candidates.{name}.numerics': {exc}") from None
+
+
 def evaluate_gate(
     report_path: Path, target: TargetProfile, budget: Budget, candidate: str | None = None, verify: bool = False
 ) -> dict[str, Any]:
     rep = _report(report_path)
     cand = select_candidate(rep, report_path, candidate)
+    precision = candidate_precision(rep, report_path, cand["name"])
     art = _artifact(report_path, cand)
     if verify:
         cand["degradation"] = verify_measurement(report_path, rep, cand, art)
     graph = analyse(art)  # memory and MACs from the artifact itself, not from the report
-    precision = "int8" if graph.quantized else "fp32"
+    # the report's precision picks the latency rate, so it must be the artifact's: integer compute means the graph
+    # quantizes activations (QuantizeLinear nodes); a float or weight-only graph has none
+    if precision.integer_compute != graph.quantized:
+        raise UserError(
+            f"{report_path}: field 'candidates.{cand['name']}.precision': the report says {precision.name} but "
+            f"{art.name} {'quantizes' if graph.quantized else 'does not quantize'} its activations (edited report?)"
+        )
     measured = {
         "esa_degradation_rel": cand["degradation"]["esa_rel"],
         "esa_degradation_abs": cand["degradation"]["esa_abs"],
@@ -245,14 +263,15 @@ def evaluate_gate(
     return {
         "report": str(report_path),
         "candidate": cand["name"],
-        "precision": precision,
+        "precision": precision.label,
+        "numerics": precision.record(),
         "verified": verify,
         "artifact": str(art),
         "target": target.name,
         "target_description": target.description,
         "passed": all(c["status"] != "fail" for c in checks),
         "checks": checks,
-        "graph": {"macs": graph.macs, "params": graph.params, "precision": precision},
+        "graph": {"macs": graph.macs, "params": graph.params, "precision": precision.label},
         "note": "latency is an estimate from the target profile's calibrated MAC rate, not a board measurement",
     }
 
@@ -273,20 +292,37 @@ def _fmt(v: float | None, unit: str) -> str:
     return f"{v:+.5f}"
 
 
+ROW_HEADER = ("check", "status", "measured", "limit", "margin")
+STATUS = {"pass": "PASS", "fail": "FAIL", "skipped": "skip"}
+
+
+def gate_rows(g: dict[str, Any]) -> list[tuple[str, str, str, str, str]]:
+    """The gate's checks as formatted cells (:data:`ROW_HEADER`): the one rendering the Markdown summary and the
+    command's terminal table share."""
+    return [
+        (c["description"], STATUS[c["status"]], _fmt(c["value"], c["unit"]), _fmt(c["limit"], c["unit"]),
+         _fmt(c["margin"], c["unit"]))
+        for c in g["checks"]
+    ]  # fmt: skip
+
+
+def gate_title(g: dict[str, Any]) -> str:
+    return (
+        f"gate on {g['target']}, candidate {g['candidate']} ({g['precision']}): {'PASSED' if g['passed'] else 'FAILED'}"
+    )
+
+
 def gate_markdown(g: dict[str, Any]) -> str:
-    icon = {"pass": "PASS", "fail": "FAIL", "skipped": "skip"}
     lines = [
         f"### murso-edge gate: {'PASSED' if g['passed'] else 'FAILED'} on `{g['target']}` ({g['target_description']})",
         "",
-        "| check | status | measured | limit | margin |",
-        "|---|---|---|---|---|",
+        "| " + " | ".join(ROW_HEADER) + " |",
+        "|" + "---|" * len(ROW_HEADER),
+        *("| " + " | ".join(row) + " |" for row in gate_rows(g)),
+        "",
+        f"Artifact `{g['artifact']}`, {g['graph']['macs']:,} MACs per frame. {g['note']}.",
+        "",
     ]
-    for c in g["checks"]:
-        lines.append(
-            f"| {c['description']} | {icon[c['status']]} | {_fmt(c['value'], c['unit'])} | "
-            f"{_fmt(c['limit'], c['unit'])} | {_fmt(c['margin'], c['unit']) if c['margin'] is not None else '-'} |"
-        )
-    lines += ["", f"Artifact `{g['artifact']}`, {g['graph']['macs']:,} MACs per frame. {g['note']}.", ""]
     return "\n".join(lines)
 
 

@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from murso_edge.config import load_config
 from murso_edge.errors import UserError
+from murso_edge.precision import Precision
 
 # Shipped profiles live in the project's recipes/targets/ (next to src/ in a checkout or editable install).
 TARGETS_DIR = Path(__file__).resolve().parents[3] / "recipes" / "targets"
@@ -56,11 +57,18 @@ class TargetProfile(BaseModel):
     def model_memory_bytes(self) -> int:
         return int(self.ddr_bytes * self.model_ddr_share)
 
-    def estimate_latency_ms(self, macs: int, precision: str) -> float:
-        """Estimated latency of one frame (ms) at this profile's clock."""
-        rate = self.throughput.int8_gmacs if precision == "int8" else self.throughput.fp32_gmacs
-        rate *= self.clock_mhz / self.throughput.reference_clock_mhz
-        return macs / (rate * 1e9) * 1e3
+    def rate_gmacs(self, precision: Precision) -> float:
+        """Effective GMAC/s at this profile's clock for a model of ``precision``: the integer rate where layers
+        compute on integers (weights and activations quantized; sub-8-bit weights run on the same int8 kernels,
+        no faster), else the float rate (a weight-only quantized model dequantizes and computes in float)."""
+        rate = self.throughput.int8_gmacs if precision.integer_compute else self.throughput.fp32_gmacs
+        return rate * self.clock_mhz / self.throughput.reference_clock_mhz
+
+    def estimate_latency_ms(self, macs: int, precision: Precision | str) -> float:
+        """Estimated latency of one frame (ms) at this profile's clock; ``precision`` typed, or its name."""
+        if isinstance(precision, str):
+            precision = Precision.parse(precision)
+        return macs / (self.rate_gmacs(precision) * 1e9) * 1e3
 
     def memory(self, field: str) -> int:
         """A memory size by name, for budget limits written as ``l2``, ``ocm`` or ``model_memory``."""

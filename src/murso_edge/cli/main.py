@@ -388,22 +388,13 @@ def gate(
     except Exception as exc:  # noqa: BLE001 - fail closed: never pass because the gate broke
         typer.echo(f"murso-edge: error: gate could not evaluate: {type(exc).__name__}: {exc}", err=True)
         raise typer.Exit(2) from None
-    t = Table(
-        title=f"gate on {prof.name}, candidate {g['candidate']} ({g['precision']}): "
-        f"{'PASSED' if g['passed'] else 'FAILED'}"
-    )
-    for col in ("check", "status", "measured", "limit", "margin"):
-        t.add_column(col, justify="left" if col == "check" else "right")
-    from murso_edge.budget.gate import _fmt
+    from murso_edge.budget.gate import ROW_HEADER, gate_rows, gate_title
 
-    for c in g["checks"]:
-        t.add_row(
-            c["description"],
-            c["status"].upper(),
-            _fmt(c["value"], c["unit"]),
-            _fmt(c["limit"], c["unit"]),
-            _fmt(c["margin"], c["unit"]) if c["margin"] is not None else "-",
-        )
+    t = Table(title=gate_title(g))
+    for col in ROW_HEADER:
+        t.add_column(col, justify="left" if col == "check" else "right")
+    for row in gate_rows(g):
+        t.add_row(*row)
     console.print(t)
     console.print(f"{g['note']}; wrote {', '.join(str(p) for p in paths.values())}")
     if os.environ.get("GITHUB_STEP_SUMMARY"):

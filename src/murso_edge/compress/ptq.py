@@ -17,7 +17,8 @@ from typing import Protocol
 import onnx
 from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
-from murso_edge.compress.recipe import ActivationSettings, CalibrationSettings, QuantizeSettings, WeightSettings
+from murso_edge.compress.ptq_settings import ActivationSettings, CalibrationSettings, WeightSettings
+from murso_edge.compress.recipe_v1 import QuantizeSettings
 from murso_edge.errors import UserError
 from murso_edge.export.artifacts import module_path
 

@@ -1,7 +1,8 @@
 """The post-training stages of recipe v2: ``fold_bn``, ``equalize``, ``bias_correction`` (model -> model) and
 ``ptq`` (model -> an int8 ONNX QDQ candidate, measured by the runner in onnxruntime).
 
-Each is configured by one typed object, which is exactly what the recipe's ``stages:`` entry parses into.
+Each is configured by one typed object, which is exactly what the recipe's ``stages:`` entry parses into, and
+declares on it what the pipeline needs to know (``pipeline/base.py``); each registers itself at the bottom.
 """
 
 from __future__ import annotations
@@ -19,11 +20,13 @@ from murso_edge.compress.calibration import PoseCalibrationReader
 from murso_edge.compress.equalize import equalize, per_tensor_step_ratio, range_spread
 from murso_edge.compress.fold import DEAD_VARIANCE, fold_batchnorm, zero_dead_channels
 from murso_edge.compress.ptq import quantize_int8
-from murso_edge.compress.recipe import ActivationSettings, CalibrationSettings, WeightSettings
+from murso_edge.compress.ptq_settings import ActivationSettings, CalibrationSettings, WeightSettings
 from murso_edge.export.artifacts import artifact_filename
 from murso_edge.export.onnx_graph import export_onnx, get_meta, prune_unused, save_onnx_atomic, set_meta
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
+from murso_edge.pipeline.registry import register_stage
+from murso_edge.precision import int8
 
 
 class FoldBnSettings(StageSettings):
@@ -31,6 +34,8 @@ class FoldBnSettings(StageSettings):
 
     ``zero_dead_channels``: first zero the weights of channels whose BatchNorm variance is ~0 (constant in
     training; compress/fold.py), which otherwise set per-tensor weight scales 10-70x too coarse."""
+
+    checkpointable = False  # a folded model has no BatchNorm: it does not load as a Mobile-URSONet
 
     kind: Literal["fold_bn"] = "fold_bn"
     zero_dead_channels: bool = False
@@ -42,6 +47,8 @@ class EqualizeSettings(StageSettings):
 
     ``relu6: keep`` bounds the scales so that ReLU6 clips every calibration image's values as before (needs the
     recipe's calibration images); ``to_relu`` is the DFQ paper's ReLU6 -> ReLU swap (v1 ``quantize.equalize``)."""
+
+    checkpointable = False  # equalisation works on the folded model
 
     kind: Literal["equalize"] = "equalize"
     iterations: int = Field(20, ge=1)
@@ -60,6 +67,9 @@ class BiasCorrectionSettings(StageSettings):
 class PtqSettings(StageSettings):
     """onnxruntime static quantization of the working model to a QDQ int8 candidate (``model_<name>.onnx``)."""
 
+    default_candidate = "int8"
+    changes_model = False  # an artifact stage: followers under torchrun skip it
+
     kind: Literal["ptq"] = "ptq"
     weights: WeightSettings = WeightSettings()
     activations: ActivationSettings = ActivationSettings()
@@ -76,6 +86,12 @@ class PtqSettings(StageSettings):
         if self.pow2_rounding != "up" and not self.power_of_two:
             raise ValueError("pow2_rounding is set but power_of_two is not: set power_of_two: true")
         return self
+
+    def layer_patterns(self) -> tuple[str, list[str]]:
+        return "keep_float", list(self.keep_float)
+
+    def export_opset(self) -> int | None:
+        return self.opset
 
 
 def run_fold_bn(cfg: FoldBnSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
@@ -114,8 +130,8 @@ def run_bias_correction(cfg: BiasCorrectionSettings, model: MobileURSONet, ctx: 
 
 
 def run_ptq(cfg: PtqSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
-    name = ctx.claim_name(cfg.name or "int8")
-    cal_data = ctx.require_calibration("ptq")
+    name = ctx.claim_name(cfg.candidate_names()[0])
+    cal_data = ctx.require_calibration(cfg.kind)
     meta = dataclasses.replace(ctx.meta, model=model.config)
     out_path = ctx.stage_dir / artifact_filename(name)
     src_path = ctx.stage_dir / f".{name}.prepared_fp32.onnx"
@@ -135,7 +151,7 @@ def run_ptq(cfg: PtqSettings, model: MobileURSONet, ctx: StageContext) -> StageO
     if cfg.power_of_two:
         from murso_edge.qat.pow2 import round_qdq_scales_pow2
 
-        batches = ctx.calibration_arrays(cfg.calibration.batch_size, "ptq") if cfg.pow2_rounding == "mse" else None
+        batches = ctx.calibration_arrays(cfg.calibration.batch_size, cfg.kind) if cfg.pow2_rounding == "mse" else None
         proto, details["power_of_two"] = round_qdq_scales_pow2(proto, cfg.pow2_rounding, batches)
     save_onnx_atomic(proto, out_path)
     scheme = {
@@ -147,6 +163,11 @@ def run_ptq(cfg: PtqSettings, model: MobileURSONet, ctx: StageContext) -> StageO
         "pow2_rounding": cfg.pow2_rounding if cfg.power_of_two else None,
         "keep_float": cfg.keep_float,
     }
-    return StageOutcome(
-        model=model, candidates=[Candidate(name, "int8", out_path, scheme)], details=details, changed=False
-    )
+    cand = Candidate(name, int8(cfg.power_of_two, cfg.keep_float), out_path, scheme)
+    return StageOutcome(model=model, candidates=[cand], details=details, changed=False)
+
+
+register_stage(FoldBnSettings, run_fold_bn)
+register_stage(EqualizeSettings, run_equalize)
+register_stage(BiasCorrectionSettings, run_bias_correction)
+register_stage(PtqSettings, run_ptq)

@@ -14,9 +14,13 @@ stages:
 output: out/int8
 ```
 
-Recipe v1 (a ``quantize:`` section instead of ``stages:``) still loads: it is translated to the stage list it always
-meant, fold_bn -> [equalize] -> [bias_correction] -> ptq, so ``--set quantize.calibration.method=entropy`` keeps
-working on old recipes. Relative paths are taken from the current working directory (run from the project root).
+Recipe v1 (a ``quantize:`` section instead of ``stages:``) still loads: ``compress/recipe_v1.py`` translates it to
+the stage list it always meant, so ``--set quantize.calibration.method=entropy`` keeps working on old recipes.
+Relative paths are taken from the current working directory (run from the project root).
+
+This module names no stage kind: what it checks about stages (candidate names, whether ``save_model`` can save the
+model they leave) each stage declares on its settings class (``pipeline/base.py``); the stage union is the
+registry's (``pipeline/registry.py``), rebuilt when a stage registers later.
 """
 
 from __future__ import annotations
@@ -26,12 +30,43 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from murso_edge.compress.recipe import EvalData, LatencySettings, ModelRef, QuantizeSettings
 from murso_edge.config import _format_validation, apply_overrides, read_yaml
 from murso_edge.errors import UserError
-from murso_edge.pipeline.registry import StageConfig
+from murso_edge.export.artifacts import FP32_CANDIDATE, artifact_filename
+from murso_edge.pipeline import registry
 
 RECIPE_VERSION = 2
+REFERENCE_MODEL = "models/reference-8bins.pt"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class ModelRef(_Strict):
+    path: str = REFERENCE_MODEL
+    bins: int | None | Literal["any"] = "any"  # when set, the checkpoint must have this many bins
+
+
+class EvalData(_Strict):
+    data: str = "synthetic"  # or a SPEED / SPEED+ root
+    split: str = "test"
+    n: int | None = Field(500, ge=1)  # synthetic: images; SPEED: first n (None = all)
+    batch_size: int = Field(32, ge=1)
+    # synthetic only: render this seed instead of the split's own (test 3), for figures on images nobody chose
+    seed: int | None = Field(None, ge=0)
+
+    @model_validator(mode="after")
+    def _seed_is_synthetic(self) -> EvalData:
+        if self.seed is not None and self.data != "synthetic":
+            raise ValueError("seed: only synthetic evaluation data is rendered from a seed")
+        return self
+
+
+class LatencySettings(_Strict):
+    runs: int = Field(30, ge=30)
+    warmup: int = Field(5, ge=0)
+    threads: int = Field(1, ge=1)
 
 
 class Recipe(BaseModel):
@@ -43,7 +78,7 @@ class Recipe(BaseModel):
     model: ModelRef = ModelRef()
     eval: EvalData = EvalData()
     calibration: str | None = "calibration/synthetic-256.yaml"
-    stages: list[StageConfig] = Field(min_length=1)
+    stages: list[registry.stage_union()] = Field(min_length=1)  # type: ignore[valid-type]
     latency: LatencySettings = LatencySettings()
     output: str = "out/int8"
     # also write the final working model as a weights-only checkpoint (``model.pt``, format v2: a pruned or
@@ -54,13 +89,25 @@ class Recipe(BaseModel):
     final: str | None = None
 
     @model_validator(mode="after")
-    def _final_is_a_candidate(self) -> Recipe:
-        if self.final is None:
-            return self
-        defaults = {"ptq": "int8", "qat": "qat"}
-        names = {"fp32"} | {s.name or defaults[s.kind] for s in self.stages if s.kind in defaults}
-        if self.final not in names:
-            raise ValueError(f"{self.final!r} is not a candidate of this recipe (candidates: {sorted(names)})")
+    def _candidates_are_unique_and_final_is_one(self) -> Recipe:
+        """Two candidates of one run may not share a name (nor a file); refused here, before any work."""
+        owner = {FP32_CANDIDATE: "the float model's candidate"}
+        for i, s in enumerate(self.stages):
+            for name in s.candidate_names():
+                try:
+                    artifact_filename(name)
+                except ValueError as exc:
+                    raise ValueError(f"field 'stages.{i}.name': {exc}") from None
+                if name in owner:
+                    raise ValueError(
+                        f"field 'stages.{i}.name': candidate name {name!r} is already {owner[name]}; give this stage "
+                        "another 'name'"
+                    )
+                owner[name] = f"stage {i}'s ({s.kind})"
+        if self.final is not None and self.final not in owner:
+            raise ValueError(
+                f"field 'final': {self.final!r} is not a candidate of this recipe (candidates: {sorted(owner)})"
+            )
         return self
 
     @model_validator(mode="after")
@@ -81,37 +128,22 @@ class Recipe(BaseModel):
 
     @model_validator(mode="after")
     def _saved_model_must_load(self) -> Recipe:
-        if self.save_model and any(s.kind in ("fold_bn", "equalize") for s in self.stages):
+        unsaveable = [s.kind for s in self.stages if not s.checkpointable]
+        if self.save_model and unsaveable:
             raise ValueError(
-                "save_model writes a model that must load as a Mobile-URSONet: leave fold_bn and "
-                "equalize to the recipe that quantizes it"
+                "save_model writes a model that must load as a Mobile-URSONet: leave "
+                f"{' and '.join(dict.fromkeys(unsaveable))} to the recipe that quantizes it"
             )
         return self
 
 
-def v1_to_stages(quantize: dict[str, Any]) -> list[dict[str, Any]]:
-    """The stage list a v1 ``quantize:`` section stands for (validated as v1 first, so its errors read as before)."""
-    q = QuantizeSettings.model_validate(quantize)
-    stages: list[dict[str, Any]] = [{"kind": "fold_bn"}]
-    if q.equalize.enabled:
-        stages.append({"kind": "equalize", "iterations": q.equalize.iterations, "relu6": "to_relu"})
-    if q.bias_correction:
-        stages.append(
-            {"kind": "bias_correction", "per_channel": q.weights.per_channel, "batch_size": q.calibration.batch_size}
-        )
-    stages.append(
-        {
-            "kind": "ptq",
-            "name": "int8",
-            "weights": q.weights.model_dump(),
-            "activations": q.activations.model_dump(),
-            "calibration": q.calibration.model_dump(),
-            "float_head_outputs": q.float_head_outputs,
-            "keep_float": list(q.keep_float),
-            "opset": q.opset,
-        }
-    )
-    return stages
+def _rebuild_stage_union() -> None:
+    """A stage registered after this module was imported (a plug-in, a test's toy stage) becomes parseable."""
+    Recipe.model_fields["stages"].annotation = list[registry.stage_union()]  # type: ignore[valid-type]
+    Recipe.model_rebuild(force=True)
+
+
+registry.on_register(_rebuild_stage_union)
 
 
 def _translate_v1(data: dict[str, Any], path: str) -> dict[str, Any]:
@@ -121,6 +153,8 @@ def _translate_v1(data: dict[str, Any], path: str) -> dict[str, Any]:
     quantize = data.get("quantize") or {}
     if not isinstance(quantize, dict):
         raise UserError(f"{path}: field 'quantize': expected a mapping")
+    from murso_edge.compress.recipe_v1 import v1_to_stages
+
     try:
         out["stages"] = v1_to_stages(quantize)
     except ValidationError as err:

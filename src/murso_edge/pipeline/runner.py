@@ -39,13 +39,16 @@ from murso_edge.model.ursonet import MobileURSONet, count_parameters
 from murso_edge.pipeline.base import Candidate, StageContext
 from murso_edge.pipeline.preflight import check_recipe_against
 from murso_edge.pipeline.recipe import Recipe, input_paths
-from murso_edge.pipeline.registry import FOLLOWER_SKIPS, stage_function
+from murso_edge.pipeline.registry import stage_function
 from murso_edge.pipeline.report import REPORT_FORMAT, REPORT_VERSION, degradation, metrics_of, write_reports
+from murso_edge.precision import FP32
 from murso_edge.runtime.ort import OrtPosePredictor, make_session
 from murso_edge.runtime.timing import time_interleaved
 from murso_edge.train.engine import join_process_group
 
 MODEL_FILE = "model.pt"
+V1_INT8_CANDIDATE = "int8"  # report v1's candidate (model_int8.onnx), described by its ``int8`` section
+DEFAULT_OPSET = 17  # the fp32 candidate's opset when no stage declares one (``StageSettings.export_opset``)
 
 
 def load_calibration(path: str) -> CalibrationSet:
@@ -63,8 +66,8 @@ def run_recipe(recipe: Recipe, recipe_path: Path | str | None = None) -> dict[st
     """Run every stage and return report v2 (also written to ``<output>/report.json`` and ``report.md``).
 
     Under ``torchrun --nproc_per_node N`` rank 0 does all of that; the other ranks (which return None) follow the
-    stages only to take part in the training ones (``finetune``, ``qat``) with DistributedDataParallel, each
-    rendering its own shard of every global batch."""
+    stages that change the working model or train (``StageSettings.runs_on_followers``), taking part in the
+    training ones with DistributedDataParallel, each rendering its own shard of every global batch."""
     gpu = torch.cuda.is_available() and any(getattr(s, "device", "cpu") != "cpu" for s in recipe.stages)
     rank, size = join_process_group(cuda=gpu)
     torch.manual_seed(recipe.seed)
@@ -106,7 +109,7 @@ def _follow(recipe: Recipe, model: MobileURSONet, meta, eval_data, cal_data, ran
         )
         working = model
         for cfg in recipe.stages:
-            if cfg.kind not in FOLLOWER_SKIPS:
+            if cfg.runs_on_followers:
                 working = stage_function(cfg.kind)(cfg, working, ctx).model
 
 
@@ -176,9 +179,9 @@ def _run_in(
 
     fp32_path = stage / artifact_filename(FP32_CANDIDATE)
     fp32_meta = dataclasses.replace(meta, model=working.config)
-    opset = next((c.opset for c in recipe.stages if c.kind == "ptq"), 17)
+    opset = next((o for o in (c.export_opset() for c in recipe.stages) if o is not None), DEFAULT_OPSET)
     save_onnx_atomic(prune_unused(export_onnx(working, fp32_meta, opset)), fp32_path)
-    fp32 = Candidate(FP32_CANDIDATE, "fp32", fp32_path, {"engine": "torch.onnx (TorchScript) export, float32"})
+    fp32 = Candidate(FP32_CANDIDATE, FP32, fp32_path, {"engine": "torch.onnx (TorchScript) export, float32"})
     all_cands = [(fp32, len(recipe.stages) - 1), *candidates]
     final = recipe.final or (candidates[-1][0].name if candidates else FP32_CANDIDATE)
 
@@ -194,7 +197,8 @@ def _run_in(
         proto = onnx.load(str(c.path))
         entry = {
             "name": c.name,
-            "precision": c.precision,
+            "precision": c.precision.label,  # "fp32", "int8": what users' scripts read
+            "numerics": c.precision.record(),  # the typed precision (murso_edge.precision), for gate and export
             "stage": idx,
             "file": c.path.name,
             **file_record(c.path),
@@ -208,16 +212,26 @@ def _run_in(
             entry["torch_metrics"] = c.torch_metrics
             entry["parity_esa_rel"] = (m["esa"] - c.torch_metrics["esa"]) / c.torch_metrics["esa"]
         cand_report[c.name] = entry
-    report = _assemble(recipe, meta, model, eval_data, cal_data, baseline, stages, cand_report, final, timings)
+    v1_int8 = _v1_int8_candidate([c for c, _ in all_cands])
+    report = _assemble(recipe, meta, model, eval_data, cal_data, baseline, stages, cand_report, final, timings, v1_int8)
     if saved is not None:
         report["saved_model"] = {"file": saved.name, **file_record(saved), "params": count_parameters(working)}
     return report
 
 
-def _assemble(recipe, meta, model, eval_data, cal_data, baseline, stages, cands, final, timings) -> dict[str, Any]:
+def _v1_int8_candidate(cands: list[Candidate]) -> str | None:
+    """The candidate report v1's ``int8`` section describes: the integer-compute candidate named like v1's
+    artifact (``int8``) if there is one, else the first integer-compute one; None without any."""
+    integer = [c.name for c in cands if c.precision.integer_compute and c.precision.weights == 8]
+    return V1_INT8_CANDIDATE if V1_INT8_CANDIDATE in integer else next(iter(integer), None)
+
+
+def _assemble(
+    recipe, meta, model, eval_data, cal_data, baseline, stages, cands, final, timings, v1_int8: str | None
+) -> dict[str, Any]:
     pre, lat = meta.preprocessing, recipe.latency
     fin = cands[final]
-    int8 = cands.get("int8") or next((c for c in cands.values() if c["precision"] == "int8"), None)
+    int8 = cands[v1_int8] if v1_int8 is not None else None
     fp32 = cands[FP32_CANDIDATE]
     report: dict[str, Any] = {
         "format": REPORT_FORMAT,

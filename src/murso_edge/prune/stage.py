@@ -2,11 +2,14 @@
 
 Each returns a new dense MobileURSONet whose ``config`` describes its pruned shape (no masks), so checkpoints,
 ONNX export and every decoder work on it unchanged; the input model is never modified (it may be the baseline).
-Register with ``STAGES``: kind -> (settings class, run function).
+Each settings class checks its amounts against the head it will receive in its ``preflight`` hook, before any
+stage of the recipe runs, and tracks the head's shape for the next stage; each stage registers itself at the
+bottom (``pipeline/registry.py``).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any, Literal
@@ -15,8 +18,10 @@ import numpy as np
 import torch
 from pydantic import Field, model_validator
 
+from murso_edge.errors import UserError
 from murso_edge.model.ursonet import MobileURSONet, count_parameters
-from murso_edge.pipeline.base import StageContext, StageOutcome, StageSettings
+from murso_edge.pipeline.base import ModelShape, SettingError, StageContext, StageOutcome, StageSettings
+from murso_edge.pipeline.registry import register_stage
 from murso_edge.prune.bins import bin_mass, keep_outputs, redundant_outputs, select_outputs
 from murso_edge.prune.features import Compensation, prune_features
 from murso_edge.prune.head import FeatureStats, ori_logits, pooled_features
@@ -48,6 +53,14 @@ class PruneBinsSettings(StageSettings):
             raise ValueError("nothing to prune: set redundant, min_mass or keep_top")
         return self
 
+    def preflight(self, shape: ModelShape) -> ModelShape:
+        if shape.bins is None:
+            raise SettingError(
+                "", "the model's orientation head is a quaternion regression (no bins): there are no bins to prune"
+            )
+        # how many bins survive depends on the calibration images: the count is an upper bound from here on
+        return shape.but(outputs=min(shape.outputs, self.keep_top)) if self.keep_top is not None else shape
+
 
 class PruneFeaturesSettings(StageSettings):
     """Keep ``keep`` head inputs (or the fraction ``ratio`` of them) by ``importance``, deleting the rest from the
@@ -72,6 +85,21 @@ class PruneFeaturesSettings(StageSettings):
     def needs_calibration(self) -> bool:
         return self.compensate != "none" or self.importance not in DATA_FREE
 
+    def kept(self, features: int) -> int:
+        """How many of ``features`` head inputs the stage keeps."""
+        return self.keep if self.keep is not None else max(1, round(self.ratio * features))
+
+    def preflight(self, shape: ModelShape) -> ModelShape:
+        f, n = shape.features, self.kept(shape.features)
+        if not 1 <= n <= f - 1:
+            field, value = ("keep", self.keep) if self.keep is not None else ("ratio", self.ratio)
+            raise SettingError(
+                field,
+                f"{value} keeps {n} of the {f} head inputs this stage receives; keep 1..{f - 1} (deleting some, "
+                "not all)",
+            )
+        return shape.but(features=n)
+
 
 class LowRankSettings(StageSettings):
     """Factor the orientation head to rank r by truncated SVD; r from ``rank``, ``ratio`` (of min(F, K)),
@@ -86,10 +114,44 @@ class LowRankSettings(StageSettings):
     whiten: bool = True
     batch_size: int = Field(32, ge=1)
 
+    renames_layers = True  # ori.1 becomes ori.1 (F -> r) + ori.2 (r -> K)
+
     @model_validator(mode="after")
     def _one_amount(self) -> LowRankSettings:
         _exactly_one(self, ("rank", "ratio", "energy", "param_budget"))
         return self
+
+    def preflight(self, shape: ModelShape) -> ModelShape:
+        f, k, r0 = shape.features, shape.outputs, shape.rank
+        most = max_rank(f, k, r0)
+        head = f"the orientation head this stage receives (F {f} inputs, K {k} outputs" + (
+            f", already rank {r0})" if r0 is not None else ")"
+        )
+        if self.rank is not None and self.rank > most:
+            limit = f"min(F, K) = {min(f, k)}" if r0 is None or r0 >= min(f, k) else f"its rank {r0}"
+            raise SettingError(
+                "rank", f"{self.rank} is above {limit} of {head}: a higher rank would grow the head, not factor it"
+            )
+        if self.ratio is not None and r0 is not None and math.ceil(self.ratio * min(f, k)) > r0:
+            raise SettingError(
+                "ratio",
+                f"{self.ratio} of min(F, K) = {min(f, k)} is rank {math.ceil(self.ratio * min(f, k))}, above {head}: "
+                "it would grow the head",
+            )
+        if self.rank is not None:
+            r = self.rank
+        elif self.ratio is not None:
+            r = math.ceil(self.ratio * min(f, k))
+        elif self.param_budget is not None:
+            r = max(1, min(most, (self.param_budget - k) // (f + k)))
+        else:
+            r = most  # energy: chosen on the calibration images, at most this
+        return shape.but(rank=r)
+
+
+def max_rank(f: int, k: int, rank: int | None) -> int:
+    """The highest rank a factorisation of a Linear(F, K) head (already of rank ``rank``) can have."""
+    return min(f, k) if rank is None else min(f, k, rank)
 
 
 def calibration_features(model: MobileURSONet, ctx: StageContext, stage: str, batch_size: int) -> torch.Tensor:
@@ -118,6 +180,8 @@ def _sizes(before: MobileURSONet, after: MobileURSONet) -> dict[str, Any]:
 
 def run_prune_bins(cfg: PruneBinsSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
     """Delete redundant and/or low-mass bins; details give the deleted bins' mean probability on calibration."""
+    if model.bins is None:  # the preflight checks it on the recipe; this is for a direct call
+        raise UserError("stage 'prune_bins': the model's orientation head is a regression (no bins)")
     feats = None
     if ctx.calibration_data is not None or cfg.min_mass is not None or cfg.keep_top is not None:
         feats = calibration_features(model, ctx, "prune_bins", cfg.batch_size)
@@ -141,9 +205,9 @@ def run_prune_bins(cfg: PruneBinsSettings, model: MobileURSONet, ctx: StageConte
 def run_prune_features(cfg: PruneFeaturesSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
     """Delete the least important head inputs with the backbone channels and head columns that carry them."""
     n = model.num_features
-    keep_n = cfg.keep if cfg.keep is not None else max(1, round(cfg.ratio * n))
-    if keep_n > n:
-        raise ValueError(f"prune_features: keep={keep_n} exceeds the model's {n} head inputs")
+    keep_n = cfg.kept(n)
+    if not 1 <= keep_n <= n - 1:  # the preflight checks it on the recipe; this is for a direct call
+        raise UserError(f"field 'keep': {keep_n} of the model's {n} head inputs is outside 1..{n - 1}")
     feats = q = t = None
     if cfg.needs_calibration:
         feats = calibration_features(model, ctx, "prune_features", cfg.batch_size)
@@ -162,7 +226,14 @@ def run_low_rank(cfg: LowRankSettings, model: MobileURSONet, ctx: StageContext) 
     stats = FeatureStats.of(calibration_features(model, ctx, "low_rank", cfg.batch_size)) if cfg.whiten else None
     svals = singular_values(model, stats)
     f, k = model.num_features, model.config.ori_outputs
-    r = choose_rank(svals, f, k, rank=cfg.rank, ratio=cfg.ratio, energy=cfg.energy, param_budget=cfg.param_budget)
+    most = max_rank(f, k, model.config.ori_rank)
+    if cfg.rank is not None and cfg.rank > most:  # not cut silently: a higher rank grows the head
+        raise UserError(f"field 'rank': {cfg.rank} is above the highest rank {most} of the head this stage receives")
+    try:
+        r = choose_rank(svals, f, k, rank=cfg.rank, ratio=cfg.ratio, energy=cfg.energy, param_budget=cfg.param_budget)
+    except ValueError as exc:
+        raise UserError(f"field 'param_budget': {exc}") from None
+    r = min(r, most)
     pruned = factor_head(model, r, stats)
     energy = float((svals[:r] ** 2).sum() / (svals**2).sum())
     details = _sizes(model, pruned) | {
@@ -175,8 +246,12 @@ def run_low_rank(cfg: LowRankSettings, model: MobileURSONet, ctx: StageContext) 
 
 
 StageFn = Callable[[Any, MobileURSONet, StageContext], StageOutcome]
+# kind -> (settings class, run function), for direct use (tests, benchmarks); the recipe reads the registry
 STAGES: dict[str, tuple[type[StageSettings], StageFn]] = {
-    "prune_bins": (PruneBinsSettings, run_prune_bins),
-    "prune_features": (PruneFeaturesSettings, run_prune_features),
-    "low_rank": (LowRankSettings, run_low_rank),
+    spec.kind: (spec.settings, spec.run)
+    for spec in (
+        register_stage(PruneBinsSettings, run_prune_bins),
+        register_stage(PruneFeaturesSettings, run_prune_features),
+        register_stage(LowRankSettings, run_low_rank),
+    )
 }

@@ -22,6 +22,8 @@ from pydantic import Field, model_validator
 from murso_edge.export.artifacts import artifact_filename
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
+from murso_edge.pipeline.registry import register_stage
+from murso_edge.precision import int8
 from murso_edge.qat.exponent_search import ExponentSearch
 from murso_edge.qat.scheme import QatScheme
 from murso_edge.train.engine import DistillSettings, ranks_weight_sha256
@@ -32,6 +34,10 @@ from murso_edge.train.keep_best import BestKeeper, KeepBest
 class QatSettings(FitSettings, StageSettings):
     """A QAT run: the scheme, its calibration, and the fine-tuning (``images``, ``optim``, ``data``, ``distill``
     from :class:`FitSettings`; distillation from the float baseline is on by default)."""
+
+    default_candidate = "qat"
+    changes_model = False  # an artifact stage that trains: torchrun's followers run it for their shards
+    trains = True
 
     kind: Literal["qat"] = "qat"
     scheme: QatScheme = QatScheme()
@@ -84,6 +90,9 @@ class QatSettings(FitSettings, StageSettings):
                 "grid none of them was trained on"
             )
         return self
+
+    def layer_patterns(self) -> tuple[str, list[str]]:
+        return "scheme.keep_float", list(self.scheme.keep_float)
 
 
 def _calibration(ctx: StageContext, cfg: QatSettings):
@@ -194,7 +203,7 @@ def run_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> StageO
     from murso_edge.qat.export import export_qdq
     from murso_edge.qat.prepare import convert
 
-    name = ctx.claim_name(cfg.name or "qat")
+    name = ctx.claim_name(cfg.candidate_names()[0])
     fq, details = train_qat(cfg, model, ctx)
     if not ctx.writes:  # a torchrun follower: it trained its shard; rank 0 scores and writes the artifact
         return StageOutcome(model=model, details=details, changed=False)
@@ -212,8 +221,9 @@ def run_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> StageO
         raise RuntimeError(f"{path.name}: scales that are not powers of two: {check['not_pow2'][:5]}")
     scheme = {"engine": "torchao PT2E QAT (prepare_qat_pt2e / convert_pt2e), dynamo ONNX export"}
     scheme.update(cfg.scheme.describe())
-    cand = Candidate(name, "int8", path, scheme=scheme, torch_metrics=torch_metrics)
+    precision = int8(cfg.scheme.pow2, cfg.scheme.keep_float)
+    cand = Candidate(name, precision, path, scheme=scheme, torch_metrics=torch_metrics)
     return StageOutcome(model=model, candidates=[cand], details=details, changed=False)
 
 
-STAGES = {"qat": (QatSettings, run_qat)}
+register_stage(QatSettings, run_qat)

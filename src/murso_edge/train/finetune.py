@@ -21,6 +21,7 @@ from murso_edge.data.synthetic import SPLIT_SEEDS, SceneSpec, SyntheticDataset
 from murso_edge.errors import UserError
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import StageContext, StageOutcome, StageSettings
+from murso_edge.pipeline.registry import register_stage
 from murso_edge.train.average import ParamAverager, WeightAverage
 from murso_edge.train.engine import (
     DistillSettings,
@@ -105,6 +106,8 @@ def resolve_device(name: str) -> str:
 
 
 class FinetuneSettings(FitSettings, StageSettings):
+    trains = True  # torchrun's followers run it for their shards of every batch
+
     kind: Literal["finetune"] = "finetune"
     # best state on validation images (train/keep_best.py); None (the default, as before): the state at the end
     keep_best: KeepBest | None = None
@@ -238,3 +241,6 @@ def run_finetune(cfg: FinetuneSettings, model: MobileURSONet, ctx: StageContext)
         details["keep_best"] = keeper.record()
     student.eval()
     return StageOutcome(model=student, details=details)
+
+
+register_stage(FinetuneSettings, run_finetune)
