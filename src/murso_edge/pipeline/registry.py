@@ -58,6 +58,7 @@ def register_stage(settings: type[StageSettings], run: StageFn) -> StageSpec:
     """Add a stage kind to the table (idempotent for the same class; another class under a taken kind is a bug)."""
     if not (isinstance(settings, type) and issubclass(settings, StageSettings)):
         raise TypeError(f"{settings!r} is not a StageSettings subclass")
+    _load_builtins()  # built-ins first, whoever registers first (the order of the kinds an error lists)
     spec = StageSpec(settings, run)
     old = _TABLE.get(spec.kind)
     if old is not None and old.settings is not settings:

@@ -124,19 +124,17 @@ class LowRankSettings(StageSettings):
     def preflight(self, shape: ModelShape) -> ModelShape:
         f, k, r0 = shape.features, shape.outputs, shape.rank
         most = max_rank(f, k, r0)
-        head = f"the orientation head this stage receives (F {f} inputs, K {k} outputs" + (
-            f", already rank {r0})" if r0 is not None else ")"
-        )
+        if r0 is None or r0 >= min(f, k):
+            head = f"min(F, K) = {min(f, k)} of the orientation head this stage receives (F {f}, K {k})"
+        else:
+            head = f"rank {r0} of the orientation head this stage receives, already factored (F {f}, K {k})"
         if self.rank is not None and self.rank > most:
-            limit = f"min(F, K) = {min(f, k)}" if r0 is None or r0 >= min(f, k) else f"its rank {r0}"
-            raise SettingError(
-                "rank", f"{self.rank} is above {limit} of {head}: a higher rank would grow the head, not factor it"
-            )
+            raise SettingError("rank", f"{self.rank} is above the {head}: a higher rank would grow the head")
         if self.ratio is not None and r0 is not None and math.ceil(self.ratio * min(f, k)) > r0:
             raise SettingError(
                 "ratio",
-                f"{self.ratio} of min(F, K) = {min(f, k)} is rank {math.ceil(self.ratio * min(f, k))}, above {head}: "
-                "it would grow the head",
+                f"{self.ratio} of min(F, K) = {min(f, k)} is rank {math.ceil(self.ratio * min(f, k))}, above the "
+                f"{head}: it would grow the head",
             )
         if self.rank is not None:
             r = self.rank
