@@ -14,6 +14,7 @@ from murso_edge.compress.fold import fold_batchnorm
 from murso_edge.export.onnx_graph import export_onnx
 from murso_edge.model import MobileURSONet
 from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
+from murso_edge.precision import INT8
 
 runner = CliRunner()
 
@@ -94,6 +95,23 @@ def test_target_profiles_load_and_estimate():
     assert a53.memory("l2") == 1024 * 1024 and a53.memory("ocm") == 256 * 1024
 
 
+def test_latency_estimate_reads_the_typed_precision():
+    from murso_edge.precision import FP32, INT8, INT8_POW2, Precision
+
+    a53 = load_target("zu3eg")  # fp32_gmacs 2.27, int8_gmacs 3.632 at its reference clock 1200 MHz (its YAML)
+    macs = 300_000_000
+    int8_ms, fp32_ms = macs / 3.632e9 * 1e3, macs / 2.27e9 * 1e3
+    assert a53.estimate_latency_ms(macs, INT8) == pytest.approx(int8_ms, rel=1e-12)
+    assert a53.estimate_latency_ms(macs, INT8_POW2) == pytest.approx(int8_ms, rel=1e-12)
+    assert a53.estimate_latency_ms(macs, FP32) == pytest.approx(fp32_ms, rel=1e-12)
+    # weight-only int8 dequantizes and computes in float; 4-bit weights with int8 activations run int8 kernels
+    assert a53.estimate_latency_ms(macs, Precision(8, None)) == pytest.approx(fp32_ms, rel=1e-12)
+    assert a53.estimate_latency_ms(macs, Precision(4, 8)) == pytest.approx(int8_ms, rel=1e-12)
+    assert a53.estimate_latency_ms(macs, "int8") == a53.estimate_latency_ms(macs, INT8)  # a name still reads
+    with pytest.raises(ValueError, match="not a precision"):
+        a53.estimate_latency_ms(macs, "int-eight")
+
+
 def test_user_profile_by_path(tmp_path):
     text = load_target("zu3eg").model_dump_json()
     p = tmp_path / "my-board.yaml"
@@ -133,8 +151,20 @@ def test_gate_passes_and_writes_outputs(int8_report, tmp_path):
     assert pb["limit"] == 2 * 1024**3 * 0.25 and pb["margin"] == pb["limit"] - pb["value"]
     junit = (tmp_path / "g" / "junit.xml").read_text()
     assert junit.count("<testcase") == 5 and 'failures="0"' in junit
-    assert "PASSED" in (tmp_path / "g" / "gate.md").read_text()
+    md = (tmp_path / "g" / "gate.md").read_text()
+    assert "PASSED" in md
     assert rep["degradation"]["esa_rel"] == g["checks"][0]["value"]
+    assert g["precision"] == "int8" and g["numerics"] == INT8.record()  # the report's typed precision
+    # one renderer: the terminal table shows the cells gate.md has, formatted alike
+    from murso_edge.budget.gate import gate_rows
+
+    for desc, status, measured, limit, _margin in gate_rows(g):
+        assert f"| {desc} | {status} | {measured} | {limit} |" in md
+        assert status in r.output and measured in r.output and limit in r.output
+    assert next(c for c in g["checks"] if c["id"] == "latency_ms_estimate")["value"] == pytest.approx(
+        g["graph"]["macs"] / 3.632e9 * 1e3,
+        rel=1e-12,  # an int8 candidate: zu3eg's int8 rate
+    )
 
 
 def test_gate_fails_with_exit_1_when_budget_tightened(int8_report, tmp_path):

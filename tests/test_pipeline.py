@@ -11,6 +11,7 @@ import yaml
 from typer.testing import CliRunner
 
 from murso_edge.cli.main import app
+from murso_edge.precision import FP32, INT8, Precision
 
 runner = CliRunner()
 
@@ -126,7 +127,10 @@ def test_report_v2_structure_and_figures(stages_run):
     # folding removes BatchNorm parameters: 2 per channel of every BN (MobileNet-v2 at width 1: 17,056 channels)
     assert rep["stages"][0]["params"] < rep["params"]["count"]
     assert set(rep["candidates"]) == {"fp32", "int8", "int8_pt"}
-    for c in rep["candidates"].values():
+    for c in rep["candidates"].values():  # the typed precision each stage declared, and its label for scripts
+        assert Precision.of_candidate(c) == (FP32 if c["name"] == "fp32" else INT8)
+        assert c["precision"] == ("fp32" if c["name"] == "fp32" else "int8")
+        assert c["numerics"]["weights_bits"] == (None if c["name"] == "fp32" else 8)
         assert _sha(out / c["file"]) == c["sha256"] == rep["files"][c["file"]]["sha256"]
         assert c["degradation"]["esa_rel"] == pytest.approx(
             (c["metrics"]["esa"] - rep["baseline"]["esa"]) / rep["baseline"]["esa"]
@@ -170,6 +174,42 @@ def test_gate_and_export_take_any_candidate(stages_run, tmp_path):
     man = json.loads((tmp_path / "b32" / "manifest.json").read_text())
     assert man["precision"] == "fp32" and man["model_card"]["candidate"] == "fp32"
     assert (tmp_path / "b32" / "model.float.onnx").is_file()
+
+
+def test_report_v2_without_numerics_still_gates_and_exports(stages_run, tmp_path):
+    """Reports written before candidates carried ``numerics`` (the typed precision) read by their label."""
+    _, out, rep = stages_run
+    old = tmp_path / "old"
+    old.mkdir()
+    for f in rep["files"]:
+        (old / f).write_bytes((out / f).read_bytes())
+    edited = json.loads(json.dumps(rep))
+    for c in edited["candidates"].values():
+        del c["numerics"]
+    (old / "report.json").write_text(json.dumps(edited))
+    budget = tmp_path / "loose.yaml"
+    budget.write_text(yaml.safe_dump({"defaults": {"esa_rel_max": 100.0}}))
+    for cand, precision in (("fp32", "fp32"), ("int8", "int8")):
+        args = ["gate", "--report", str(old / "report.json"), "--target", "zu3eg", "--budget", str(budget)]
+        r = runner.invoke(app, [*args, "--candidate", cand, "--out-dir", str(tmp_path / f"g-{cand}")])
+        assert r.exit_code == 0, r.output
+        g = json.loads((tmp_path / f"g-{cand}" / "gate.json").read_text())
+        assert g["precision"] == precision and g["numerics"] == (FP32 if cand == "fp32" else INT8).record()
+    r = runner.invoke(app, ["export", "--report", str(old / "report.json"), "--out", str(tmp_path / "b")])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "b" / "manifest.json").read_text())["precision"] == "int8"
+
+
+def test_fp32_candidate_follows_the_opset_a_stage_declares(tmp_path):
+    from murso_edge.pipeline.recipe import load_recipe
+    from murso_edge.pipeline.runner import DEFAULT_OPSET, fp32_opset
+
+    def opset(stages):
+        return fp32_opset(load_recipe(_write(tmp_path, "r", {"format_version": 2, "stages": stages})))
+
+    assert opset([{"kind": "fold_bn"}, {"kind": "ptq", "opset": 13}, {"kind": "ptq", "name": "b"}]) == 13
+    assert opset([{"kind": "fold_bn"}]) == DEFAULT_OPSET == 17
+    assert load_recipe(_write(tmp_path, "v1", {"quantize": {"opset": 15}})).stages[-1].export_opset() == 15
 
 
 def test_edited_degradation_is_refused(stages_run, tmp_path):

@@ -5,6 +5,10 @@ where the stage changed the model), ``candidates`` (every artifact: precision, f
 degradation against the baseline), ``final`` (the candidate gate and export take by default). The final
 candidate's metric keys (``esa``, ``e_q_deg``, ``e_t_rel``, ``e_t_m``, ``n_images``) and ``degradation.esa_rel``
 sit at the top level, as in report v1; v1's ``float``, ``float_onnx``, ``int8`` sections are kept.
+
+A candidate's ``precision`` is the label of its typed precision (``fp32``, ``int8``, ``w8a32``, ``mixed``) and
+``numerics`` its whole record (``murso_edge.precision``); ``numerics`` was added within v2, so readers take a v2
+report without it by the label alone.
 """
 
 from __future__ import annotations

@@ -179,8 +179,7 @@ def _run_in(
 
     fp32_path = stage / artifact_filename(FP32_CANDIDATE)
     fp32_meta = dataclasses.replace(meta, model=working.config)
-    opset = next((o for o in (c.export_opset() for c in recipe.stages) if o is not None), DEFAULT_OPSET)
-    save_onnx_atomic(prune_unused(export_onnx(working, fp32_meta, opset)), fp32_path)
+    save_onnx_atomic(prune_unused(export_onnx(working, fp32_meta, fp32_opset(recipe))), fp32_path)
     fp32 = Candidate(FP32_CANDIDATE, FP32, fp32_path, {"engine": "torch.onnx (TorchScript) export, float32"})
     all_cands = [(fp32, len(recipe.stages) - 1), *candidates]
     final = recipe.final or (candidates[-1][0].name if candidates else FP32_CANDIDATE)
@@ -217,6 +216,12 @@ def _run_in(
     if saved is not None:
         report["saved_model"] = {"file": saved.name, **file_record(saved), "params": count_parameters(working)}
     return report
+
+
+def fp32_opset(recipe: Recipe) -> int:
+    """The ``fp32`` candidate's ONNX opset: the first a stage declares (``export_opset``), so the float twin of an
+    int8 candidate is exported alike; else :data:`DEFAULT_OPSET`."""
+    return next((o for o in (s.export_opset() for s in recipe.stages) if o is not None), DEFAULT_OPSET)
 
 
 def _v1_int8_candidate(cands: list[Candidate]) -> str | None:
