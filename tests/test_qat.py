@@ -389,6 +389,7 @@ def test_qat_stage_writes_a_candidate_with_torch_parity(tiny_checkpoint, tmp_pat
     from murso_edge.evaluate import evaluate_predictor, torch_predictor
     from murso_edge.model.checkpoint import load_checkpoint
     from murso_edge.pipeline.base import StageContext
+    from murso_edge.precision import INT8_POW2
     from murso_edge.qat.stage import QatSettings, run_qat
     from murso_edge.runtime.ort import OrtPosePredictor
 
@@ -421,7 +422,7 @@ def test_qat_stage_writes_a_candidate_with_torch_parity(tiny_checkpoint, tmp_pat
     assert out.changed is False and out.model is model
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())  # working model untouched
     (cand,) = out.candidates
-    assert cand.path == tmp_path / "model_qat-pow2.onnx" and cand.precision == "int8"
+    assert cand.path == tmp_path / "model_qat-pow2.onnx" and cand.precision == INT8_POW2
     assert out.details["images"] == 16 and out.details["observers_frozen_at"] == 8
     assert out.details["artifact"]["all_pow2"] and out.details["artifact"]["float_layers"] == []
     es = out.details["exponent_search"]  # every learned activation exponent tried one step either side
