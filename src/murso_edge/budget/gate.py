@@ -224,9 +224,9 @@ def evaluate_gate(
     if verify:
         cand["degradation"] = verify_measurement(report_path, rep, cand, art)
     graph = analyse(art)  # memory and MACs from the artifact itself, not from the report
-    # the report's precision picks the latency rate, so it must be the artifact's: integer compute means the graph
-    # quantizes activations (QuantizeLinear nodes); a float or weight-only graph has none
-    if precision.integer_compute != graph.quantized:
+    # the report's precision picks the latency rate, so it must be the artifact's: quantized activations are what
+    # QuantizeLinear nodes make; a float or weight-only graph has none
+    if (precision.activations is not None) != graph.quantized:
         raise UserError(
             f"{report_path}: field 'candidates.{cand['name']}.precision': the report says {precision.name} but "
             f"{art.name} {'quantizes' if graph.quantized else 'does not quantize'} its activations (edited report?)"

@@ -159,7 +159,7 @@ def _run_in(
             "name": cfg.name or cfg.kind,
             "params": count_parameters(working),
             "param_bytes": _param_bytes_fp32(working),
-            "precision": "fp32",
+            "precision": FP32.label,  # the working model between stages is float
             "seconds": None,
             "metrics": evaluate_torch(working, f"after {cfg.kind}") if outcome.changed else None,
             "candidates": [c.name for c in outcome.candidates],

@@ -91,12 +91,13 @@ class PruneFeaturesSettings(StageSettings):
 
     def preflight(self, shape: ModelShape) -> ModelShape:
         f, n = shape.features, self.kept(shape.features)
-        if not 1 <= n <= f - 1:
-            field, value = ("keep", self.keep) if self.keep is not None else ("ratio", self.ratio)
+        if not 1 <= n <= f - 1 and self.keep is not None:
             raise SettingError(
-                field,
-                f"{value} keeps {n} of the {f} head inputs this stage receives; keep 1..{f - 1} (deleting some, "
-                "not all)",
+                "keep", f"{n} is outside 1..{f - 1}: this stage receives {f} head inputs and must delete some, not all"
+            )
+        if not 1 <= n <= f - 1:
+            raise SettingError(
+                "ratio", f"{self.ratio} keeps {n} of the {f} head inputs this stage receives; it must keep 1..{f - 1}"
             )
         return shape.but(features=n)
 
