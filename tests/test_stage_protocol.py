@@ -124,11 +124,12 @@ def _write(d: Path, name: str, rec: dict) -> Path:
 
 
 def _recipe(d: Path, model: Path, stages: list, **extra) -> Path:
+    cal = _write(d, "cal", {"kind": "synthetic", "split": "calib", "n": 8})
     rec = {
         "format_version": 2,
         "model": {"path": str(model)},
         "eval": {"n": 8, "batch_size": 8},
-        "calibration": None,
+        "calibration": str(cal),
         "stages": stages,
         "latency": {"runs": 30, "warmup": 0},
         "output": str(d / "out"),
@@ -331,6 +332,31 @@ def test_final_names_a_declared_candidate(tmp_path):
     rec = _recipe(tmp_path, tmp_path / "no-such-model.pt", [{"kind": "toy_w8"}], final="int8")
     r = runner.invoke(app, ["quantize", "--recipe", str(rec)])
     assert "['fp32', 'toy']" in _one_line_refusal(r, rec, "final", tmp_path / "out")
+
+
+QUIET = {  # the same stages set not to read calibration images
+    "low_rank": {"whiten": False},
+    "equalize": {"relu6": "to_relu"},
+    "prune_features": {"compensate": "none", "importance": "l2"},
+    "prune_bins": {"keep_top": None},
+}
+
+
+@pytest.mark.parametrize(
+    "stage",
+    [{"kind": "ptq"}, {"kind": "low_rank", "rank": 4}, {"kind": "equalize"}, {"kind": "prune_features", "keep": 10},
+     {"kind": "prune_bins", "keep_top": 9}, {"kind": "qat"}],
+)  # fmt: skip
+def test_a_stage_that_reads_calibration_images_needs_them_at_load(tmp_path, stage):
+    rec = _recipe(tmp_path, tmp_path / "no-such-model.pt", [{"kind": "toy_w8"}, stage], calibration=None)
+    r = runner.invoke(app, ["quantize", "--recipe", str(rec)])
+    line = _one_line_refusal(r, rec, "calibration", rec.parent / "out")
+    assert f"stage 1 ({stage['kind']}) reads calibration" in line
+    # the declaration follows the settings: set not to read them, the same stage loads without calibration
+    from murso_edge.pipeline.recipe import load_recipe
+
+    if stage["kind"] in QUIET:
+        load_recipe(_recipe(tmp_path, tmp_path / "m.pt", [{**stage, **QUIET[stage["kind"]]}], calibration=None))
 
 
 def test_registering_is_one_line_and_kinds_do_not_collide():

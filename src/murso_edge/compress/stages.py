@@ -55,6 +55,9 @@ class EqualizeSettings(StageSettings):
     relu6: Literal["keep", "to_relu"] = "keep"
     batch_size: int = Field(16, ge=1)
 
+    def uses_calibration(self) -> bool:
+        return self.relu6 == "keep"
+
 
 class BiasCorrectionSettings(StageSettings):
     """Empirical bias correction against the int8 weight rounding that the following ``ptq`` applies."""
@@ -62,6 +65,9 @@ class BiasCorrectionSettings(StageSettings):
     kind: Literal["bias_correction"] = "bias_correction"
     per_channel: bool = True  # must match the ptq stage's weights.per_channel
     batch_size: int = Field(16, ge=1)
+
+    def uses_calibration(self) -> bool:
+        return True
 
 
 class PtqSettings(StageSettings):
@@ -86,6 +92,9 @@ class PtqSettings(StageSettings):
         if self.pow2_rounding != "up" and not self.power_of_two:
             raise ValueError("pow2_rounding is set but power_of_two is not: set power_of_two: true")
         return self
+
+    def uses_calibration(self) -> bool:
+        return True
 
     def layer_patterns(self) -> tuple[str, list[str]]:
         return "keep_float", list(self.keep_float)

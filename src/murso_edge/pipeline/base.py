@@ -98,6 +98,11 @@ class StageSettings(BaseModel):
         """Names of the candidates this stage will write (unique in a recipe, checked when it loads)."""
         return [self.name or self.default_candidate] if self.default_candidate else []
 
+    def uses_calibration(self) -> bool:
+        """Whether the stage reads the recipe's calibration images (a recipe without ``calibration`` is refused at
+        load, not when the stage is reached)."""
+        return False
+
     def layer_patterns(self) -> tuple[str, list[str]]:
         """``(field path below the stage, patterns)`` of the settings that name Conv/Linear layers by module path
         or glob (``keep_float``); the preflight refuses a pattern that matches no layer. ``("", [])``: none."""

@@ -127,6 +127,17 @@ class Recipe(BaseModel):
         return self
 
     @model_validator(mode="after")
+    def _calibration_where_a_stage_reads_it(self) -> Recipe:
+        if self.calibration is None:
+            for i, s in enumerate(self.stages):
+                if s.uses_calibration():
+                    raise ValueError(
+                        f"field 'calibration': stage {i} ({s.kind}) reads calibration images, and the recipe sets "
+                        "none (calibration: null)"
+                    )
+        return self
+
+    @model_validator(mode="after")
     def _saved_model_must_load(self) -> Recipe:
         unsaveable = [s.kind for s in self.stages if not s.checkpointable]
         if self.save_model and unsaveable:

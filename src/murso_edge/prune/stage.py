@@ -53,6 +53,9 @@ class PruneBinsSettings(StageSettings):
             raise ValueError("nothing to prune: set redundant, min_mass or keep_top")
         return self
 
+    def uses_calibration(self) -> bool:
+        return self.min_mass is not None or self.keep_top is not None
+
     def preflight(self, shape: ModelShape) -> ModelShape:
         if shape.bins is None:
             raise SettingError(
@@ -84,6 +87,9 @@ class PruneFeaturesSettings(StageSettings):
     @property
     def needs_calibration(self) -> bool:
         return self.compensate != "none" or self.importance not in DATA_FREE
+
+    def uses_calibration(self) -> bool:
+        return self.needs_calibration
 
     def kept(self, features: int) -> int:
         """How many of ``features`` head inputs the stage keeps."""
@@ -121,6 +127,9 @@ class LowRankSettings(StageSettings):
     def _one_amount(self) -> LowRankSettings:
         _exactly_one(self, ("rank", "ratio", "energy", "param_budget"))
         return self
+
+    def uses_calibration(self) -> bool:
+        return self.whiten
 
     def preflight(self, shape: ModelShape) -> ModelShape:
         f, k, r0 = shape.features, shape.outputs, shape.rank

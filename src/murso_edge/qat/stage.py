@@ -91,6 +91,9 @@ class QatSettings(FitSettings, StageSettings):
             )
         return self
 
+    def uses_calibration(self) -> bool:
+        return True  # the observers' ranges are calibrated before training
+
     def layer_patterns(self) -> tuple[str, list[str]]:
         return "scheme.keep_float", list(self.scheme.keep_float)
 
