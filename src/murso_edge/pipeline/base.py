@@ -9,8 +9,9 @@ runner. The runner, not the stage, scores models and writes the report, so every
 A stage also *declares* what the pipeline must know about it, on its settings class (class-level attributes and
 hook methods of :class:`StageSettings`, defaults below), so the generic layer (recipe, preflight, registry,
 runner) never names a stage kind: its default candidate name, whether torchrun's follower ranks run it, whether
-it renames layers or leaves a model that cannot be saved as a checkpoint, which of its fields hold layer patterns,
-its ONNX opset preference, and a preflight hook that checks its settings against the model shape it will receive.
+it renames layers or leaves a model that cannot be saved as a checkpoint, whether it reads calibration images,
+which of its fields hold layer patterns, its ONNX opset preference, and a preflight hook that checks its settings
+against the model shape it will receive. A candidate carries a typed precision (``murso_edge.precision``).
 A stage registers itself in one line: ``register_stage(MySettings, run_my_stage)`` (``pipeline/registry.py``).
 """
 
@@ -28,9 +29,7 @@ from pydantic import BaseModel, ConfigDict
 from murso_edge.data.base import PoseDataset
 from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
 from murso_edge.model.ursonet import MobileURSONet
-from murso_edge.precision import FP32, INT8, INT8_POW2, Precision
-
-__all__ = ["FP32", "INT8", "INT8_POW2", "Precision"]  # re-exported: the typed precision a Candidate carries
+from murso_edge.precision import Precision
 
 
 class SettingError(ValueError):
