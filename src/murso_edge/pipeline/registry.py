@@ -84,9 +84,12 @@ def _load_builtins() -> None:
 
 
 def stages() -> dict[str, StageSpec]:
-    """Every registered stage, by kind, in registration order (built-ins first)."""
+    """Every registered stage, by kind: the built-ins in :data:`BUILTIN_MODULES` order whichever was imported first,
+    then the others in registration order (the order an unknown-kind error lists them in)."""
     _load_builtins()
-    return dict(_TABLE)
+    rank = {m: i for i, m in enumerate(BUILTIN_MODULES)}
+    order = sorted(enumerate(_TABLE.values()), key=lambda e: (rank.get(e[1].settings.__module__, len(rank)), e[0]))
+    return {spec.kind: spec for _, spec in order}
 
 
 def stage_union() -> Any:
