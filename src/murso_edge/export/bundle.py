@@ -32,6 +32,7 @@ from murso_edge.export.ort_optimize import HOST_ONLY_OPTIMIZERS, optimize_offlin
 from murso_edge.export.signing import load_signing_key, manifest_text, signed
 from murso_edge.io import staged_dir
 from murso_edge.pipeline.report import load_report, select_candidate
+from murso_edge.precision import Precision
 
 CARD_KEYS = ("esa", "e_q_deg", "e_t_rel", "e_t_m", "n_images")
 
@@ -66,7 +67,11 @@ def export_bundle(
     art = report_path.parent / cand["file"]
     if not art.is_file() or sha256_file(art) != cand["sha256"]:
         raise UserError(f"{art}: missing or not the artifact the report describes (re-run quantize)")
-    precision = cand["precision"] if cand["precision"] in ("int8", "fp32") else "fp32"
+    try:
+        numerics = Precision.of_candidate(cand)
+    except ValueError as err:
+        raise UserError(f"{report_path}: field 'candidates.{cand['name']}.precision': {err}") from None
+    precision = numerics.label
     this_bundle = _card(cand["metrics"], report_path, f"candidates.{cand['name']}.metrics")
     float_card = _card(report.get("float"), report_path, "float")
     proto = onnx.load(str(art))
@@ -84,7 +89,7 @@ def export_bundle(
 
     inputs = [report_path.parent, report_path, *([sign_key] if sign_key is not None else [])]
     with staged_dir(out, inputs=inputs, kind="bundle") as stage:
-        portable = "model.qdq.onnx" if precision == "int8" else "model.float.onnx"
+        portable = "model.qdq.onnx" if numerics.quantized else "model.float.onnx"
         save_onnx_atomic(decoded, stage / portable)
         optimize_offline(stage / portable, stage / "model.onnx")
         pre = meta.preprocessing
@@ -139,6 +144,7 @@ def export_bundle(
                 "portable_model": portable,
             },
             "precision": precision,
+            "numerics": numerics.record(),
             "runtime": "run.py",
             "inputs": {"image": ["batch", 3, pre.input_height, pre.input_width]},
             "outputs": {"position": ["batch", 3], "quaternion": ["batch", 4]},

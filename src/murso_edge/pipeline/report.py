@@ -8,6 +8,10 @@ sit at the top level, as in report v1; v1's ``float``, ``float_onnx``, ``int8`` 
 
 Reading one back is here too (:func:`load_report`, :func:`select_candidate`): ``gate`` and ``export`` take a
 candidate from a report the same way, with the same checks.
+
+A candidate's ``precision`` is the label of its typed precision (``fp32``, ``int8``, ``w8a32``, ``mixed``) and
+``numerics`` its whole record (``murso_edge.precision``); ``numerics`` was added within v2, so readers take a v2
+report without it by the label alone.
 """
 
 from __future__ import annotations

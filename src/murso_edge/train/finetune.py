@@ -22,6 +22,7 @@ from murso_edge.distributed import ranks_weight_sha256
 from murso_edge.errors import UserError
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import StageContext, StageOutcome, StageSettings
+from murso_edge.pipeline.registry import register_stage
 from murso_edge.train.average import ParamAverager, WeightAverage
 from murso_edge.train.engine import FitRun, FitState, FreezeBatchNorm, Teacher, fit, make_optimizer
 from murso_edge.train.keep_best import BestKeeper, KeepBest
@@ -100,6 +101,8 @@ def resolve_device(name: str) -> str:
 
 
 class FinetuneSettings(FitSettings, StageSettings):
+    trains = True  # torchrun's followers run it for their shards of every batch
+
     kind: Literal["finetune"] = "finetune"
     # best state on validation images (train/keep_best.py); None (the default, as before): the state at the end
     keep_best: KeepBest | None = None
@@ -228,3 +231,6 @@ def run_finetune(cfg: FinetuneSettings, model: MobileURSONet, ctx: StageContext)
         details["keep_best"] = keeper.record()
     student.eval()
     return StageOutcome(model=student, details=details)
+
+
+register_stage(FinetuneSettings, run_finetune)
