@@ -11,7 +11,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from murso_edge.data.base import PoseDataset
 from murso_edge.data.preprocess import to_input
@@ -19,6 +18,7 @@ from murso_edge.errors import UserError
 from murso_edge.metrics.esa import distance_breakdown, esa_score
 from murso_edge.model.checkpoint import Preprocessing
 from murso_edge.model.ursonet import MobileURSONet
+from murso_edge.progress import Progress
 
 BatchPredictor = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # x (B,3,H,W) -> q (B,4), t (B,3)
 
@@ -36,12 +36,22 @@ def torch_predictor(model: MobileURSONet, device: str = "cpu") -> BatchPredictor
 def predict_dataset(
     predict: BatchPredictor, data: PoseDataset, pre: Preprocessing, batch_size: int = 32, progress: str | None = None
 ) -> dict[str, np.ndarray]:
-    """Predictions and labels for every sample: ``q_pred``, ``t_pred``, ``q_true``, ``t_true``, ``names``."""
+    """Predictions and labels for every sample: ``q_pred``, ``t_pred``, ``q_true``, ``t_true``, ``names``.
+
+    ``progress`` names the progress bar / lines (murso_edge.progress), which show the ESA of the images so far."""
     if batch_size < 1:
         raise UserError(f"batch size must be >= 1, got {batch_size}")
     out: dict[str, list] = {"q_pred": [], "t_pred": [], "q_true": [], "t_true": [], "names": []}
     idx = list(range(len(data)))
-    bar = tqdm(total=len(idx), desc=progress, disable=None if progress else True, unit="img", leave=False)
+    bar = Progress(progress or "evaluate", len(idx), disable=not progress)
+
+    def esa_so_far() -> dict[str, float]:
+        try:
+            parts = [np.concatenate(out[k]) for k in ("q_true", "t_true", "q_pred", "t_pred")]
+            return {"esa": esa_score(*parts)["esa"]} if parts[0].size and not np.isnan(parts[0]).any() else {}
+        except ValueError:  # a non-finite pose: the final scoring reports it, the progress line just omits ESA
+            return {}
+
     for start in range(0, len(idx), batch_size):
         samples = [data[i] for i in idx[start : start + batch_size]]
         x = np.stack([to_input(s.image, pre) for s in samples])
@@ -51,7 +61,7 @@ def predict_dataset(
         out["q_true"].append(np.stack([s.q if s.q is not None else np.full(4, np.nan) for s in samples]))
         out["t_true"].append(np.stack([s.t if s.t is not None else np.full(3, np.nan) for s in samples]))
         out["names"] += [s.name for s in samples]
-        bar.update(len(samples))
+        bar.update(len(samples), esa_so_far)
     bar.close()
     return {k: (np.concatenate(v) if k != "names" else np.array(v)) for k, v in out.items()}
 

@@ -160,12 +160,11 @@ def synth(
     ext: str = typer.Option("jpg", "--ext", help="jpg (as SPEED) or png (lossless)."),
 ) -> None:
     """Render a synthetic Tango data set in SPEED's format (readable by the SPEED reader)."""
-    from tqdm import tqdm
-
     from murso_edge.config import load_config
     from murso_edge.data.geometry import Camera
     from murso_edge.data.speed import write_speed_folder
     from murso_edge.data.synthetic import SceneSpec, SyntheticDataset
+    from murso_edge.progress import track
 
     try:
         w, h = (int(v) for v in size.lower().split("x"))
@@ -183,7 +182,7 @@ def synth(
         scene = scene_of(load_checkpoint(scene_from)[1])
     cam = Camera.speed().resized(w, h)
     ds = SyntheticDataset(seed, n, cam, scene)
-    samples = (ds[i] for i in tqdm(range(n), desc="render", unit="img", disable=None))
+    samples = (ds[i] for i in track(range(n), "render", n, count=lambda _: 1))
     write_speed_folder(out, samples, split, ext=ext)
     console.print(f"wrote {n} images and {split}.json to {out}")
 

@@ -7,14 +7,12 @@ The quantizer sees it through onnxruntime's ``CalibrationDataReader`` protocol.
 
 A set holds at most ``MAX_CALIBRATION_IMAGES`` images: ranges settle after a few hundred, and the histogram
 calibrators keep every activation of every image in memory, so a typo of ``n: 100000000`` is refused up front
-instead of running for days. Progress is reported as a tqdm bar on a terminal, and as a plain line on stderr at
-most every ``PROGRESS_INTERVAL_S`` seconds where there is none (a CI log).
+instead of running for days. Progress goes through :mod:`murso_edge.progress`: a tqdm bar on a terminal, a plain
+line on stderr now and then where there is none (a CI log).
 """
 
 from __future__ import annotations
 
-import sys
-import time
 from pathlib import Path
 from typing import Literal
 
@@ -28,9 +26,9 @@ from murso_edge.data.synthetic import SPLIT_SEEDS, SceneSpec
 from murso_edge.errors import UserError
 from murso_edge.io import atomic_write
 from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
+from murso_edge.progress import Progress
 
 MAX_CALIBRATION_IMAGES = 10_000
-PROGRESS_INTERVAL_S = 10.0
 
 
 class CalibrationSet(BaseModel):
@@ -84,28 +82,25 @@ class CalibrationSet(BaseModel):
 
 
 class PoseCalibrationReader(CalibrationDataReader):
-    """Feeds calibration batches to onnxruntime's calibrators (``get_next`` -> {"image": batch} or None)."""
+    """Feeds calibration batches to onnxruntime's calibrators (``get_next`` -> {"image": batch} or None).
 
-    def __init__(self, data, pre: Preprocessing, batch_size: int = 16, progress=None) -> None:
+    ``progress`` counts the images read (:class:`murso_edge.progress.Progress`); None: one named ``calibrate``."""
+
+    def __init__(self, data, pre: Preprocessing, batch_size: int = 16, progress: Progress | None = None) -> None:
         if batch_size < 1:
             raise UserError(f"calibration batch size {batch_size}: must be >= 1")
         self.data, self.pre, self.batch_size, self.progress = data, pre, batch_size, progress
-        self._last_line = time.monotonic()
         self.rewind()
 
     def rewind(self) -> None:
         self._start = 0
 
     def _report(self, done: int) -> None:
-        """Advance the bar; without a visible bar, print a line now and then so a long run is never silent."""
-        if self.progress is not None:
-            self.progress.update(done - self._start)
-        if self.progress is not None and not getattr(self.progress, "disable", False):
-            return
-        now = time.monotonic()
-        if now - self._last_line >= PROGRESS_INTERVAL_S or done == len(self.data):
-            self._last_line = now
-            print(f"calibrate: {done}/{len(self.data)} images", file=sys.stderr, flush=True)
+        if self.progress is None:
+            self.progress = Progress("calibrate", len(self.data))
+        self.progress.update(done - self._start)
+        if done == len(self.data):
+            self.progress.close()
 
     def batches(self):
         for start in range(0, len(self.data), self.batch_size):

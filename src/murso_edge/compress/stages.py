@@ -12,7 +12,6 @@ from typing import Literal
 import onnx
 import torch
 from pydantic import Field, model_validator
-from tqdm import tqdm
 
 from murso_edge.compress.bias_correction import correct_bias
 from murso_edge.compress.calibration import PoseCalibrationReader
@@ -24,6 +23,7 @@ from murso_edge.export.artifacts import artifact_filename
 from murso_edge.export.onnx_graph import export_onnx, get_meta, prune_unused, save_onnx_atomic, set_meta
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
+from murso_edge.progress import Progress
 
 
 class FoldBnSettings(StageSettings):
@@ -120,7 +120,7 @@ def run_ptq(cfg: PtqSettings, model: MobileURSONet, ctx: StageContext) -> StageO
     out_path = ctx.stage_dir / artifact_filename(name)
     src_path = ctx.stage_dir / f".{name}.prepared_fp32.onnx"
     save_onnx_atomic(prune_unused(export_onnx(model, meta, cfg.opset)), src_path)
-    bar = tqdm(total=len(cal_data), desc=f"calibrate {name}", unit="img", leave=False, disable=None)
+    bar = Progress(f"calibrate {name}", len(cal_data))
     try:
         keep = quantize_int8(
             src_path, out_path, PoseCalibrationReader(cal_data, ctx.pre, cfg.calibration.batch_size, bar), cfg

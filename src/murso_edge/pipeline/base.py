@@ -87,13 +87,19 @@ class StageContext:
         return self.calibration_data
 
     def calibration_arrays(self, batch_size: int, stage: str) -> Iterator[np.ndarray]:
-        """Pre-processed calibration batches (float32, (B, 3, H, W)), in a fixed order."""
+        """Pre-processed calibration batches (float32, (B, 3, H, W)), in a fixed order; a progress line counts the
+        batches the stage has worked through (murso_edge.progress)."""
         from murso_edge.data.preprocess import to_input
+        from murso_edge.progress import track
 
         data = self.require_calibration(stage)
-        for start in range(0, len(data), batch_size):
-            idx = range(start, min(start + batch_size, len(data)))
-            yield np.stack([to_input(data[i].image, self.pre) for i in idx])
+
+        def batches() -> Iterator[np.ndarray]:
+            for start in range(0, len(data), batch_size):
+                idx = range(start, min(start + batch_size, len(data)))
+                yield np.stack([to_input(data[i].image, self.pre) for i in idx])
+
+        yield from track(batches(), f"{stage} calibration pass", len(data))
 
     def claim_name(self, name: str) -> str:
         """Reserve a candidate name; two candidates of one run may not share a file."""

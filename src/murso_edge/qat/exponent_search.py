@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
+from murso_edge.progress import Progress
+
 
 class ExponentSearch(BaseModel):
     """``exponent_search`` of a pow2 QAT stage: which neighbours to try, on how many calibration images."""
@@ -76,11 +78,13 @@ def search_exponents(
         return sum(loss_fn(prepared(x), i) * len(x) for i, x in enumerate(xs)) / n
 
     start = [round(float(m.log2_scale)) for m in fqs]
-    with observers_paused(prepared):
+    planned = 1 + settings.sweeps * len(fqs) * len(settings.offsets)  # at most: a sweep that moves nothing ends it
+    with observers_paused(prepared), Progress("exponent search", planned, "loss evaluations") as bar:
         for m, k in zip(fqs, start, strict=True):
             _set_exponent(m, k)  # the grid the search starts from: the calibrated one, exactly 2^k
         before = best = total()
         evaluations = 1
+        bar.update(1, lambda: {"loss": best, "loss_before": before})
         for _ in range(settings.sweeps):
             moved = False
             for m in fqs:
@@ -92,6 +96,7 @@ def search_exponents(
                     evaluations += 1
                     if loss < best:
                         best, choice = loss, k0 + d
+                    bar.update(1)
                 _set_exponent(m, choice)
                 moved |= choice != k0
             if not moved:

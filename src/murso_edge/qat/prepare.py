@@ -43,6 +43,7 @@ from torchao.quantization.pt2e.quantize_pt2e import convert_pt2e, prepare_qat_pt
 
 from murso_edge.compress.fold import fold_batchnorm
 from murso_edge.model.ursonet import MobileURSONet, ModelConfig, decode_orientation, decode_position
+from murso_edge.progress import track
 from murso_edge.qat.learned import start_learning
 from murso_edge.qat.observers import ActivationObserver, activation_observers, end_calibration
 from murso_edge.qat.quantizer import MursoQuantizer
@@ -122,7 +123,7 @@ def calibrate(prepared: torch.fx.GraphModule, batches: Iterable[np.ndarray], ema
     _set_bias_fake_quant(prepared, False)
     batches = [torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)) for x in batches]
     n = 0
-    for x in batches:
+    for x in track(batches, "qat calibrate (min/max)", sum(len(x) for x in batches)):
         prepared(x)
         n += len(x)
     if n == 0:
@@ -149,7 +150,7 @@ def mse_pass(prepared: torch.fx.GraphModule, batches: list[torch.Tensor]) -> dic
         return chosen
     for o in observers:
         o.start_mse()
-    for x in batches:
+    for x in track(batches, "qat calibrate (mse exponents)", sum(len(x) for x in batches)):
         prepared(x)
     for o in observers:
         off = o.finish_mse()

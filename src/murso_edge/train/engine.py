@@ -19,10 +19,10 @@ from typing import Any, Literal, Protocol
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch.utils.data import DataLoader, Dataset
-from tqdm import tqdm
 
 from murso_edge.errors import UserError
 from murso_edge.model.ursonet import ModelConfig
+from murso_edge.progress import Progress
 from murso_edge.train.losses import distillation_loss, orientation_loss_bins, position_loss
 
 
@@ -237,14 +237,7 @@ def fit(
         teacher.eval()
     run_loss = {"ori": 0.0, "pos": 0.0, "distill": 0.0, "n": 0}
     t0, wall0 = time.time(), state.wall_s
-    bar = tqdm(
-        total=stop_at,
-        initial=start,
-        unit="img",
-        desc=progress,
-        mininterval=30 if not _tty() else 0.5,
-        disable=True if rank != 0 else None,
-    )
+    bar = Progress(progress, stop_at, initial=start, disable=rank != 0)
     train_mode(model)
     for x, q, t in loader:
         x, q, t = x.to(device, memory_format=memory_format), q.to(device), t.to(device)
@@ -289,7 +282,7 @@ def fit(
         run_loss["pos"] += l_pos.item() * batch_size
         run_loss["distill"] += float(l_dist.item()) * batch_size
         run_loss["n"] += batch_size
-        bar.update(step_images)
+        bar.update(step_images, lambda losses=run_loss, lr=lr: _loss_stats(losses, lr, teacher is not None))
         seen = state.images_seen
         if hooks.validate is not None and (crossed(before, seen, hooks.validate_every) or seen >= total_images):
             n = max(1, run_loss["n"])
@@ -313,10 +306,11 @@ def _row_text(row: dict[str, Any]) -> str:
     return json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()})
 
 
-def _tty() -> bool:
-    import sys
-
-    return sys.stderr.isatty()
+def _loss_stats(run_loss: dict[str, float], lr: float, distill: bool) -> dict[str, float]:
+    """Mean losses since the last validation row, for the progress line."""
+    n = run_loss["n"]
+    keys = ("ori", "pos", "distill") if distill else ("ori", "pos")
+    return {**({f"loss_{k}": run_loss[k] / n for k in keys} if n else {}), "lr": lr}
 
 
 class FreezeBatchNorm:
