@@ -15,11 +15,24 @@ def _run(*args):
     return runner.invoke(app, list(args))
 
 
+CLI_COMMANDS = {
+    "model-info", "evaluate", "synth", "samples", "train", "quantize", "compress", "calib-list", "inspect", "gate",
+    "fit-table", "export", "score", "release",
+}  # fmt: skip
+
+
 def test_help_lists_stages():
+    """``--help`` lists every command (the compression, gate and export ones too) in its command table, and those
+    three are wired: called without their input each answers a usage error naming it, exit 2, no traceback."""
+    import re
+
     r = _run("--help")
     assert r.exit_code == 0
-    for cmd in ("evaluate", "train", "synth", "model-info"):
-        assert cmd in r.output
+    listed = set(re.findall(r"^\W ([a-z][a-z0-9-]*)  ", r.output, re.M))  # a row of the Commands box
+    assert CLI_COMMANDS <= listed, sorted(CLI_COMMANDS - listed)
+    for cmd, missing in (("quantize", "'--recipe'"), ("gate", "'--report'"), ("export", "--recipe or --report")):
+        r = _run(cmd)
+        assert r.exit_code == 2 and missing in r.output and "Traceback" not in r.output, (cmd, r.output)
 
 
 def test_model_info_prints_paper_counts():

@@ -1,8 +1,12 @@
-"""Every shipped recipe, target profile, budget and calibration set parses against its schema."""
+"""Every shipped recipe, target profile, budget and calibration set parses against its schema, to what its file
+says (the raw YAML is the reference: no field dropped, renamed or defaulted over), and points at shipped files."""
 
+import functools
+import math
 from pathlib import Path
 
 import pytest
+import yaml
 
 from murso_edge.budget.gate import Budget
 from murso_edge.budget.targets import TargetProfile
@@ -15,9 +19,50 @@ from murso_edge.train.recipe import TrainRecipe
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _kept(written, parsed, where: str = "") -> list[str]:
+    """Where a value ``written`` in a YAML file differs from what the schema ``parsed`` it into (JSON dump); YAML 1.1
+    reads ``1e-5`` as a string, which pydantic then reads as the number."""
+    if isinstance(written, dict):
+        if not isinstance(parsed, dict):
+            return [f"{where}: {parsed!r} is not a mapping"]
+        missing = [f"{where}.{k}: dropped" for k in written if k not in parsed]
+        return missing + [d for k, v in written.items() if k in parsed for d in _kept(v, parsed[k], f"{where}.{k}")]
+    if isinstance(written, list):
+        if not isinstance(parsed, list) or len(parsed) != len(written):
+            return [f"{where}: {written!r} parsed as {parsed!r}"]
+        return [d for i, (w, p) in enumerate(zip(written, parsed)) for d in _kept(w, p, f"{where}.{i}")]
+    if isinstance(written, bool) or isinstance(parsed, bool):
+        same = type(written) is type(parsed) and written == parsed
+    elif isinstance(parsed, (int, float)):
+        try:
+            same = math.isclose(float(written), float(parsed), rel_tol=1e-12)
+        except (TypeError, ValueError):
+            same = False
+    else:
+        same = written == parsed
+    return [] if same else [f"{where}: {written!r} parsed as {parsed!r}"]
+
+
+def test_kept_finds_a_dropped_or_changed_field():
+    assert _kept({"a": {"b": 1, "c": [1, 2]}, "lr": "1e-5"}, {"a": {"b": 1.0, "c": [1, 2], "d": 0}, "lr": 1e-5}) == []
+    assert _kept({"a": {"b": 1}}, {"a": {}}) == [".a.b: dropped"]
+    assert _kept({"a": [1, 2]}, {"a": [1, 3]}) == [".a.1: 2 parsed as 3"]
+    assert _kept({"a": True}, {"a": 1}) == [".a: True parsed as 1"]
+
+
+@functools.cache
+def _checkpoint_bins(path: str) -> int:
+    """The bins a shipped checkpoint declares, read from its metadata (memory-mapped: no weights are read)."""
+    import torch
+
+    return torch.load(ROOT / path, mmap=True, weights_only=True, map_location="cpu")["meta"]["model"]["bins"]
+
+
 @pytest.mark.parametrize("path", sorted((ROOT / "recipes").glob("train-*.yaml")), ids=lambda p: p.name)
 def test_train_recipes_parse(path):
-    assert load_config(TrainRecipe, path).total_images > 0
+    r = load_config(TrainRecipe, path)
+    assert _kept(yaml.safe_load(path.read_text()), r.model_dump(mode="json")) == []
+    assert r.total_images >= r.batch_size and r.val_every_images <= r.total_images
 
 
 def test_int8_recipe_parses_and_points_at_shipped_files():
@@ -32,8 +77,16 @@ COMPRESSION_RECIPES = sorted(p for p in (ROOT / "recipes").glob("*.yaml") if not
 
 @pytest.mark.parametrize("path", COMPRESSION_RECIPES, ids=lambda p: p.name)
 def test_compression_recipes_parse_as_v2(path):
+    """Written as v2 (not translated from v1), parsed to the stage list the file gives with every field it sets,
+    reading a shipped model with the bins it claims and a shipped calibration set."""
+    raw = yaml.safe_load(path.read_text())
     r = load_recipe(path)
-    assert r.format_version == 2 and r.stages
+    assert raw.get("format_version") == 2 and "quantize" not in raw
+    assert [s.kind for s in r.stages] == [s["kind"] for s in raw["stages"]]
+    assert _kept(raw, r.model_dump(mode="json")) == []
+    assert (ROOT / r.model.path).is_file() and (r.calibration is None or (ROOT / r.calibration).is_file())
+    if r.model.bins != "any":
+        assert _checkpoint_bins(r.model.path) == r.model.bins
     assert r.eval.n is None or r.eval.n >= 500  # every shipped figure comes from >= 500 held-out images
 
 
@@ -43,14 +96,32 @@ def test_target_profiles_parse(path):
     assert t.name == path.stem and "ASSUMED" in t.throughput.calibration
 
 
+TARGETS = sorted((ROOT / "recipes" / "targets").glob("*.yaml"))
+
+
 @pytest.mark.parametrize("path", sorted((ROOT / "recipes" / "budgets").glob("*.yaml")), ids=lambda p: p.name)
 def test_budgets_parse(path):
-    load_config(Budget, path)
+    """Each shipped target's limits are the file's defaults with that target's overrides on top; overrides name
+    shipped targets (a misspelt one would silently never apply) and memory limits name memories every target has."""
+    raw = yaml.safe_load(path.read_text())
+    b = load_config(Budget, path)
+    assert set(raw.get("targets", {})) <= {t.stem for t in TARGETS}
+    for t in TARGETS:
+        want = {**raw["defaults"], **raw.get("targets", {}).get(t.stem, {})}
+        limits = b.limits_for(t.stem).model_dump()
+        assert {k: limits[k] for k in want} == want and all(limits[k] is None for k in limits.keys() - want)
+        profile = load_config(TargetProfile, t)
+        for v in limits.values():
+            if isinstance(v, str):
+                assert profile.memory(v) > 0
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "calibration").glob("*.yaml")), ids=lambda p: p.name)
 def test_calibration_sets_parse(path):
-    assert load_config(CalibrationSet, path).size > 0
+    raw = yaml.safe_load(path.read_text())
+    c = load_config(CalibrationSet, path)
+    assert _kept(raw, c.model_dump(mode="json")) == []
+    assert c.size == (raw["n"] if raw["kind"] == "synthetic" else len(raw["files"])) > 0
 
 
 def test_override_errors_name_the_field(tmp_path):

@@ -1,5 +1,7 @@
 """Training: a resumed run gives the same weights as an uninterrupted one; the schedule is a pure function."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -78,6 +80,69 @@ def test_trains_on_a_speed_folder(tmp_path):
     out = train(r)
     m, meta = load_checkpoint(out)
     assert meta.training["images_seen"] == 8 and meta.preprocessing.input_width == 64
+    assert meta.training["data"] == "speed input 64x40"
+    # trained from the recipe's seeded initialisation: 2 AdamW steps (lr <= 1e-3, no weight decay) move each
+    # weight by at most ~lr per step, where another initialisation would differ by the weights' own size (~0.1)
+    from murso_edge.train.loop import _make_model
+
+    torch.manual_seed(r.seed)
+    init = _make_model(r)
+    step = (m.features[0][0].weight - init.features[0][0].weight).abs().max().item()
+    assert 0 < step <= 2 * 1e-3 * 1.05
+    # validated on the seeded 15 % of the folder (2 of 14 images, none of them in the 12 it trains on): the log's
+    # last row is the final weights' ESA on exactly those images
+    from murso_edge.data.speed import SpeedDataset, split_train_val
+    from murso_edge.evaluate import evaluate_predictor, torch_predictor
+
+    tr, val = split_train_val(SpeedDataset(tmp_path / "speed", "train"), r.seed)
+    names = [[s.name for s in (d[i] for i in range(len(d)))] for d in (tr, val)]
+    assert (len(names[0]), len(names[1])) == (12, 2) and not set(names[0]) & set(names[1])
+    log = json.loads((tmp_path / "run" / "log.json").read_text())
+    res, _ = evaluate_predictor(torch_predictor(m), val, meta.preprocessing, batch_size=64)
+    assert [row["images_seen"] for row in log] == [8] and log[-1]["val_esa"] == pytest.approx(res["esa"], rel=1e-4)
+
+
+def test_fit_lowers_the_loss_on_a_fixed_batch():
+    """``fit`` optimises: ten AdamW steps on one repeated batch of four images lower that batch's loss (BatchNorm
+    frozen and no dropout, so the eval-mode loss before and after is exactly the objective being stepped on)."""
+    from murso_edge.data.geometry import Camera
+    from murso_edge.data.preprocess import to_input
+    from murso_edge.data.synthetic import SyntheticDataset
+    from murso_edge.model import MobileURSONet
+    from murso_edge.model.checkpoint import Preprocessing
+    from murso_edge.train.engine import FreezeBatchNorm, fit, make_optimizer
+    from murso_edge.train.losses import orientation_loss_bins, position_loss
+
+    torch.manual_seed(0)
+    model = MobileURSONet(bins=4, dropout=0.0, position_encoding="uv_logz")
+    ds, pre = SyntheticDataset(9, 4, Camera.speed().resized(64, 40)), Preprocessing(input_width=64, input_height=40)
+    batch = [
+        (torch.from_numpy(to_input(s.image, pre)), torch.from_numpy(s.q).float(), torch.from_numpy(s.t).float())
+        for s in (ds[i] for i in range(4))
+    ]
+    x, q, t = (torch.stack(v) for v in zip(*batch))
+    bins = model.config.orientation_bins()
+    h = torch.from_numpy(bins.quaternions).float()
+
+    def loss() -> float:
+        model.eval()
+        with torch.no_grad():
+            pos, ori = model(x)
+            return float(orientation_loss_bins(ori, q, t, bins, h) + position_loss(pos, t, "uv_logz"))
+
+    class Repeat(torch.utils.data.Dataset):
+        def __len__(self):
+            return 40
+
+        def __getitem__(self, i):
+            return batch[i % 4]
+
+    before = loss()
+    opt = make_optimizer(model, "adamw", 1e-3)
+    state = fit(model, Repeat(), opt, lambda _: 1e-3, head=model.config, total_images=40, batch_size=4,
+                callbacks=[FreezeBatchNorm(0)])  # fmt: skip
+    after = loss()
+    assert state.images_seen == 40 and after < 0.8 * before, (before, after)
 
 
 def test_finetune_a_released_model_and_resume_bit_for_bit(tmp_path, tiny_checkpoint):
