@@ -29,7 +29,7 @@ def test_help_lists_stages():
     r = _run("--help")
     assert r.exit_code == 0
     listed = set(re.findall(r"^\W ([a-z][a-z0-9-]*)  ", r.output, re.M))  # a row of the Commands box
-    assert CLI_COMMANDS <= listed, sorted(CLI_COMMANDS - listed)
+    assert listed >= CLI_COMMANDS, sorted(CLI_COMMANDS - listed)
     for cmd, missing in (("quantize", "'--recipe'"), ("gate", "'--report'"), ("export", "--recipe or --report")):
         r = _run(cmd)
         assert r.exit_code == 2 and missing in r.output and "Traceback" not in r.output, (cmd, r.output)
