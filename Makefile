@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 BIN := $(VENV)/bin
 
-.PHONY: demo test lint gate-ci bench sweep clean
+.PHONY: demo test test-fast lint gate-ci bench sweep clean
 
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
@@ -14,9 +14,16 @@ $(VENV)/.installed: pyproject.toml
 demo: $(VENV)/.installed
 	$(BIN)/murso-edge quantize --recipe recipes/int8.yaml
 
+# The whole suite on every core (pytest-xdist; tests/conftest.py schedules the slow ones first), then the CI gate.
+PYTEST_PARALLEL ?= -n auto --dist loadgroup
+
 test: $(VENV)/.installed
-	$(PY) -m pytest
+	$(PY) -m pytest $(PYTEST_PARALLEL)
 	$(MAKE) gate-ci
+
+# The edit loop: everything but the tests marked slow (torchrun, QAT, training, quantize end to end, SIGKILL loops).
+test-fast: $(VENV)/.installed
+	$(PY) -m pytest $(PYTEST_PARALLEL) -m "not slow"
 
 # The budget gate on the shipped reference model's int8 artifact, for one Cortex-A9 and one Cortex-A53 target.
 gate-ci: $(VENV)/.installed

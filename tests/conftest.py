@@ -1,4 +1,11 @@
-"""Shared fixtures: tiny models and data so the suite stays fast on 2 cores."""
+"""Shared fixtures: tiny models and data so the suite stays fast on 2 cores; how the suite shares the cores.
+
+``make test`` runs the suite under pytest-xdist (``-n auto``: one worker per core, ``--dist loadgroup``). Each
+worker then runs torch on its share of the cores (1 thread on a 2-core machine): two workers with two OpenMP threads
+each on two cores spin against each other and run slower than one. Tests marked ``slow`` are collected first, so
+the long ones start at once on both workers and the many short ones fill in around them. Tests must not depend on
+order or share a path: every test writes under its own ``tmp_path`` (or a ``tmp_path_factory`` folder of a fixture).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +14,38 @@ import os
 import pytest
 import torch
 
-torch.set_num_threads(min(2, os.cpu_count() or 1))
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def torch_threads() -> int:
+    """Torch threads per test process: the cores divided among the xdist workers, at most 2 (the CI machine)."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    return max(1, min(2, _cores() // max(1, workers)))
+
+
+THREADS = torch_threads()
+torch.set_num_threads(THREADS)
+
+
+@pytest.fixture(autouse=True)
+def _restore_torch_threads():
+    """A command under test may set torch's thread count (a recipe's ``threads``); the next test gets the share back."""
+    yield
+    if torch.get_num_threads() != THREADS:
+        torch.set_num_threads(THREADS)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(config, items):
+    """Slow tests first, otherwise in pytest's order (a stable sort keeps its grouping of module fixtures): under
+    xdist the longest work starts first (longest-processing-time scheduling), which bounds the wall time by the
+    longest test instead of by whatever long test happened to be collected last."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 @pytest.fixture(scope="session")

@@ -218,6 +218,8 @@ def qat_artifact(request, tmp_path_factory):
     return {"name": request.param, "scheme": scheme, "prepared": prepared, "converted": converted, "path": path}
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("qat_artifact")  # one worker builds the module fixture's four artifacts
 def test_onnx_artifact_matches_converted_torch_pose_by_pose(qat_artifact):
     x = _batches(1, seed=5, bs=6)[0]
     with torch.no_grad():
@@ -267,6 +269,8 @@ def test_fake_quant_saturates_where_onnx_quantizelinear_does(activations):
     np.testing.assert_array_equal(got, want)
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("qat_artifact")  # one worker builds the module fixture's four artifacts
 def test_artifact_is_what_its_scheme_claims(qat_artifact):
     d = describe_qdq(qat_artifact["path"])
     name = qat_artifact["name"]
@@ -291,6 +295,7 @@ def test_artifact_is_what_its_scheme_claims(qat_artifact):
         assert not d["all_pow2"] and d["activation_dtypes"] == ["uint8"]
 
 
+@pytest.mark.slow
 def test_export_is_deterministic(tmp_path):
     torch.manual_seed(0)
     prepared, _ = prepare_qat_model(_tiny_model(), QatScheme(weights="per_tensor"), (H, W))
@@ -384,6 +389,7 @@ def test_describe_qdq_reports_float_layers_and_per_channel_scales(tmp_path):
     assert not d["weight_scales_scalar"] and len(d["per_channel_weights"]) == N_CONV + N_LINEAR - 1
 
 
+@pytest.mark.slow
 def test_qat_stage_writes_a_candidate_with_torch_parity(tiny_checkpoint, tmp_path):
     from murso_edge.data.sources import open_dataset
     from murso_edge.evaluate import evaluate_predictor, torch_predictor
@@ -462,6 +468,7 @@ def test_qat_settings_refuse_batchnorm_freezing_and_recipes_parse():
         assert all(p.power_of_two == pow2 for p in ptq)
 
 
+@pytest.mark.slow
 def test_qat_under_torchrun_two_gloo_ranks_end_with_identical_weights(tiny_checkpoint, tmp_path):
     """`torchrun --nproc_per_node 2 -m murso_edge.cli.main quantize` with a qat (learned scales, weight averaging
     and the margin term on) and a finetune stage: both ranks train (DistributedDataParallel over gloo, each its own
@@ -529,6 +536,7 @@ def test_qat_under_torchrun_two_gloo_ranks_end_with_identical_weights(tiny_check
     ]
 
 
+@pytest.mark.slow
 def test_fake_quant_trains_the_int32_bias_the_artifact_carries():
     """PT2E leaves biases float while training and rounds them to int32 (scale s_in * s_w) only at convert; with
     non-zero biases that step made the fake-quantized model and the artifact disagree. Here the training forward

@@ -107,6 +107,7 @@ def test_optimizer_gives_scales_their_own_group_and_the_schedule_scales_it():
     assert opt.param_groups[2]["params"][0] is fq.log2_scale
 
 
+@pytest.mark.slow
 def test_learn_all_scales_learns_per_tensor_weight_scales_too():
     from pydantic import ValidationError
 

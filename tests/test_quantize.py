@@ -37,6 +37,7 @@ def _quantize(recipe, *sets):
     return runner.invoke(app, args)
 
 
+@pytest.mark.slow
 def test_quantize_writes_measured_report(recipe, tmp_path):
     r = _quantize(recipe)
     assert r.exit_code == 0, r.output
@@ -59,6 +60,7 @@ def test_quantize_writes_measured_report(recipe, tmp_path):
     assert "degradation" in (out / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_same_recipe_same_seed_same_bytes(recipe, tmp_path):
     assert _quantize(recipe).exit_code == 0
     a = (tmp_path / "out" / "int8" / "model_int8.onnx").read_bytes()
@@ -73,6 +75,7 @@ def _graph(path):
     return onnx.load(str(path)).graph
 
 
+@pytest.mark.slow
 def test_options_cle_bias_correction_entropy_keep_float(recipe, tmp_path):
     """Each v1 option changes the artifact the way it claims: CLE turns ReLU6 (Clip) into Relu, keep_float leaves
     the orientation Gemm's weight in float, a clipping calibration (percentile) changes activation ranges."""

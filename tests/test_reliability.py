@@ -335,6 +335,7 @@ def _complete_version(out: Path) -> int:
     return v
 
 
+@pytest.mark.slow
 def test_sigkill_at_random_times_leaves_old_or_new(tmp_path, record):
     out = tmp_path / "out"
     rng = random.Random(13)
@@ -435,6 +436,7 @@ def test_signals_clean_up_and_exit(tmp_path, record, sig, code, msg):
     record(f"{sig.name} while writing an output", code, f"murso-edge: {msg}", "previous output, no litter")
 
 
+@pytest.mark.slow
 def test_sigterm_real_cli_process(tmp_path, record):
     out = tmp_path / "syn"
     p = subprocess.Popen(

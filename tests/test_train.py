@@ -29,6 +29,7 @@ def _recipe(out, **kw):
     )
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(tmp_path):
     full = train(_recipe(tmp_path / "a"))
     part = train(_recipe(tmp_path / "b"), max_images=8)
@@ -54,6 +55,7 @@ def test_lr_schedules():
     assert lr_at(c, 0) < 0.1 and abs(lr_at(c, 100) - 1.0) < 1e-9 and abs(lr_at(c, 550) - 0.5) < 1e-9
 
 
+@pytest.mark.slow
 def test_resume_from_a_copied_checkpoint(tmp_path):
     """A resumable checkpoint copied elsewhere (e.g. committed) continues in another output folder."""
     full = train(_recipe(tmp_path / "a"))
@@ -64,6 +66,7 @@ def test_resume_from_a_copied_checkpoint(tmp_path):
     assert all(torch.equal(a, c) for a, c in zip(ma.state_dict().values(), mc.state_dict().values()))
 
 
+@pytest.mark.slow
 def test_trains_on_a_speed_folder(tmp_path):
     """source: speed reads a SPEED folder (full-size JPEGs), shrinks frames and trains; validation on its 15 %."""
     from murso_edge.data.geometry import Camera
@@ -102,6 +105,7 @@ def test_trains_on_a_speed_folder(tmp_path):
     assert [row["images_seen"] for row in log] == [8] and log[-1]["val_esa"] == pytest.approx(res["esa"], rel=1e-4)
 
 
+@pytest.mark.slow
 def test_fit_lowers_the_loss_on_a_fixed_batch():
     """``fit`` optimises: ten AdamW steps on one repeated batch of four images lower that batch's loss (BatchNorm
     frozen and no dropout, so the eval-mode loss before and after is exactly the objective being stepped on)."""
@@ -145,6 +149,7 @@ def test_fit_lowers_the_loss_on_a_fixed_batch():
     assert state.images_seen == 40 and after < 0.8 * before, (before, after)
 
 
+@pytest.mark.slow
 def test_finetune_a_released_model_and_resume_bit_for_bit(tmp_path, tiny_checkpoint):
     """init.from_model + orientation_head copy fine-tunes a released model; stopping and resuming gives the same
     weights as an uninterrupted run, and the start really is the released model (its weights moved, not reset)."""
@@ -179,6 +184,7 @@ def test_warm_start_nearest_bins_keeps_the_decoded_orientation():
     assert ang.max() < 10.0  # the 8-bin grid spacing is 51.4 deg
 
 
+@pytest.mark.slow
 def test_torchrun_two_processes_gloo_end_with_identical_weights(tmp_path):
     """`torchrun --nproc_per_node 2` (gloo on CPU): each rank renders its own shard of every global batch, DDP
     averages the gradients, and both ranks' weights (checksums gathered from each rank) end identical."""
@@ -223,6 +229,7 @@ def test_torchrun_two_processes_gloo_end_with_identical_weights(tmp_path):
     assert sorted(shards[0] + shards[1]) == list(range(32)) and not set(shards[0]) & set(shards[1])
 
 
+@pytest.mark.slow
 def test_finetune_keep_best_returns_the_best_state_on_validation(tiny_checkpoint, tmp_path):
     """With keep_best, the stage's model is the state with the lowest validation ESA among those it scored (the
     starting model included); its validation ESA, measured again here, is that minimum."""
@@ -266,6 +273,7 @@ def test_weight_average_by_hand():
         assert rec["averaged_states"] == 3 and rec["from_images"] == 8
 
 
+@pytest.mark.slow
 def test_finetune_average_is_the_ema_of_the_trajectory(tiny_checkpoint, tmp_path):
     """The stage's averaged weights equal an EMA computed here from the weights a plain run passes through."""
     import copy
