@@ -13,7 +13,8 @@ from murso_edge.progress import INTERVAL_ENV, Progress, clock_text, track
 LINE = re.compile(
     r"^(?P<stage>[^:]+): (?P<done>\d+)/(?P<total>\d+) (?P<unit>\w[\w ]*) \((?P<pct>\d+) %\)"
     r"(?P<stats>(, [a-z_]+ [-+0-9.e]+)*)"
-    r"(, elapsed (?P<elapsed>\d+:\d\d:\d\d)(, ETA (?P<eta>\d+:\d\d:\d\d))?|, done in (?P<done_in>\d+:\d\d:\d\d))$"
+    r"(, elapsed (?P<elapsed>\d+:\d\d:\d\d)(, ETA (?P<eta>\d+:\d\d:\d\d))?"
+    r"|, done in (?P<done_in>\d+:\d\d:\d\d)|, stopped after (?P<stopped>\d+:\d\d:\d\d))$"
 )
 
 
@@ -115,12 +116,29 @@ def test_default_interval_is_15_s(monkeypatch):
     assert [m["done"] for m in _lines(stream)] == ["0", "2"]
 
 
-def test_disabled_prints_nothing():
+def test_disabled_and_follower_ranks_print_nothing(monkeypatch):
     stream = io.StringIO()
     with Progress("train", 10, stream=stream, disable=True) as p:
         p.update(10)
         p.write("row")
+    monkeypatch.setenv("RANK", "1")  # a torchrun follower: rank 0 speaks for the job
+    with Progress("qat calibrate (min/max)", 10, stream=stream, interval=0) as p:
+        p.update(10)
     assert stream.getvalue() == ""
+    monkeypatch.setenv("RANK", "0")
+    with Progress("qat calibrate (min/max)", 10, stream=stream, interval=0) as p:
+        p.update(10)
+    assert stream.getvalue().count("qat calibrate (min/max): ") == 2
+
+
+def test_a_stage_that_ends_short_of_its_total_says_so():
+    clock, stream = FakeClock(), io.StringIO()
+    with pytest.raises(RuntimeError), Progress("calibrate int8", 256, stream=stream, interval=60, clock=clock) as p:
+        clock.t += 7
+        p.update(96)
+        raise RuntimeError("the quantizer failed")
+    last = _lines(stream)[-1]
+    assert (last["done"], last["pct"], last["stopped"], last["done_in"]) == ("96", "38", "0:00:07", None)
 
 
 class Tty(io.StringIO):

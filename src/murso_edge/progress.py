@@ -10,7 +10,9 @@ a line on stderr of the form::
     qat: 4800/4800 images (100 %), loss_ori 1.982, loss_pos 0.0391, done in 0:04:02
 
 a first line when the stage starts, then at most one line every ``MURSO_EDGE_PROGRESS_INTERVAL`` seconds
-(default 15; 0 prints on every update), and a last line when it ends. The ETA assumes the rate so far holds.
+(default 15; 0 prints on every update), and a last line when it ends (``stopped after`` instead of ``done in``
+when it ends short of its total: an error, or a stage that needed fewer). The ETA assumes the rate so far holds.
+Follower ranks of a torchrun job (``RANK`` > 0) print nothing: rank 0 speaks for the job.
 """
 
 from __future__ import annotations
@@ -79,7 +81,7 @@ class Progress:
     ) -> None:
         self.desc, self.total, self.unit = desc, total, unit
         self.initial = self.done = initial
-        self.disable = disable
+        self.disable = disable or os.environ.get("RANK", "0") not in ("", "0")
         self.stream = stream if stream is not None else sys.stderr
         self.clock = clock
         self.stats: Stats = {}
@@ -87,7 +89,7 @@ class Progress:
         self.t0 = clock()
         self._bar = None
         self._last_stats = -math.inf
-        if disable:
+        if self.disable:
             return
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         if self.tty:
@@ -162,7 +164,8 @@ class Progress:
             head += f" {self.unit}"
         parts = [head] + [f"{k} {_value_text(v)}" for k, v in self._stats().items()]
         if final:
-            parts.append(f"done in {clock_text(elapsed)}")
+            short = self.total is not None and self.done < self.total
+            parts.append(f"{'stopped after' if short else 'done in'} {clock_text(elapsed)}")
         else:
             parts.append(f"elapsed {clock_text(elapsed)}")
             rate_done = self.done - self.initial
