@@ -157,11 +157,11 @@ def test_eval_seed_must_render_held_out_images():
         load_recipe(qat, ["eval.seed=-1"])
 
 
-def test_eval_seed_renders_other_images_than_the_split():
+def test_eval_seed_renders_other_images_than_the_split(tiny_checkpoint):
     from murso_edge.data.sources import open_dataset
     from murso_edge.model.checkpoint import load_checkpoint
 
-    _, meta = load_checkpoint(ROOT / "models" / "reference-8bins.pt")
+    _, meta = load_checkpoint(tiny_checkpoint)
     a = open_dataset("synthetic", "test", meta, 2)
     b = open_dataset("synthetic", "test", meta, 2, seed=11)
     c = open_dataset("synthetic", "test", meta, 2, seed=3)  # the test split's own seed
