@@ -57,6 +57,7 @@ def _sha(p):
     return hashlib.sha256(p.read_bytes()).hexdigest()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["default", "keepstem"])
 def test_int8_artifact_byte_identical_across_the_refactor(pinned_ckpt, tmp_path, case):
     import onnxruntime
