@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from murso_edge.errors import UserError
-from murso_edge.progress import INTERVAL_ENV, Progress, clock_text, track
+from murso_edge.progress import INTERVAL_ENV, Progress, clock_text, say, track
 
 # the documented form: "<stage>: <done>/<total> <unit> (<pct> %)[, <key> <value>]..., elapsed h:mm:ss[, ETA h:mm:ss]"
 LINE = re.compile(
@@ -214,3 +214,11 @@ def test_evaluation_lines_show_the_running_esa(capsys, monkeypatch, deg):
     for m in lines[1:]:
         ((key, value),) = re.findall(r", ([a-z_]+) ([-+0-9.e]+)", m["stats"])
         assert key == "esa" and float(value) == pytest.approx(np.radians(deg), abs=1e-3)
+
+
+def test_say_announces_a_step_that_cannot_count_its_work(monkeypatch):
+    stream = io.StringIO()
+    say("qat: converting and exporting model_qat.onnx", stream=stream)
+    monkeypatch.setenv("RANK", "1")
+    say("a follower's line", stream=stream)
+    assert stream.getvalue() == "qat: converting and exporting model_qat.onnx\n"

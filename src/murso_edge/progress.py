@@ -177,6 +177,20 @@ class Progress:
         print(self.line(final), file=self.stream, flush=True)
 
 
+def say(text: str, stream: TextIO | None = None) -> None:
+    """One line for a step that cannot count its work (a graph export): said before it starts, so a log shows what
+    a silent minute is spent on. Above a bar on a terminal; nothing on follower ranks."""
+    if os.environ.get("RANK", "0") not in ("", "0"):
+        return
+    stream = stream if stream is not None else sys.stderr
+    if getattr(stream, "isatty", lambda: False)():
+        from tqdm import tqdm
+
+        tqdm.write(text, file=stream)
+    else:
+        print(text, file=stream, flush=True)
+
+
 def track(
     items: Iterable[T],
     desc: str,

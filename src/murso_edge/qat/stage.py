@@ -22,6 +22,7 @@ from pydantic import Field, model_validator
 from murso_edge.export.artifacts import artifact_filename
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
+from murso_edge.progress import say
 from murso_edge.qat.exponent_search import ExponentSearch
 from murso_edge.qat.scheme import QatScheme
 from murso_edge.train.engine import DistillSettings, ranks_weight_sha256
@@ -144,6 +145,7 @@ def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tupl
     torch.manual_seed(ctx.seed)
     np.random.seed(ctx.seed)
     t0 = time.time()
+    say("qat: preparing the model (BatchNorm fold, torch.export, quantizer annotation)")
     prepared, quantizer = prepare_qat_model(model, cfg.scheme, (ctx.pre.input_height, ctx.pre.input_width))
     cal = list(_calibration(ctx, cfg))  # read once: the exponent search scores on the same images
     n_cal = calibrate(prepared, cal, cfg.observer_ema)
@@ -201,6 +203,7 @@ def run_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> StageO
     torch_metrics = ctx.evaluate_torch(fq, f"{name} (torch fake-quant)")
     meta = dataclasses.replace(ctx.meta, model=model.config)
     path = ctx.stage_dir / artifact_filename(name)
+    say(f"qat: converting and exporting {path.name} (convert_pt2e, dynamo ONNX exporter)")
     export_qdq(convert(fq.graph), meta, path)
     check = describe_qdq(path)
     details["artifact"] = {
