@@ -13,7 +13,6 @@ from typing import Literal
 import onnx
 import torch
 from pydantic import Field, model_validator
-from tqdm import tqdm
 
 from murso_edge.compress.bias_correction import correct_bias
 from murso_edge.compress.calibration import PoseCalibrationReader
@@ -27,6 +26,7 @@ from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
 from murso_edge.pipeline.registry import register_stage
 from murso_edge.precision import int8
+from murso_edge.progress import Progress
 
 
 class FoldBnSettings(StageSettings):
@@ -145,7 +145,7 @@ def run_ptq(cfg: PtqSettings, model: MobileURSONet, ctx: StageContext) -> StageO
     out_path = ctx.stage_dir / artifact_filename(name)
     src_path = ctx.stage_dir / f".{name}.prepared_fp32.onnx"
     save_onnx_atomic(prune_unused(export_onnx(model, meta, cfg.opset)), src_path)
-    bar = tqdm(total=len(cal_data), desc=f"calibrate {name}", unit="img", leave=False, disable=None)
+    bar = Progress(f"calibrate {name}", len(cal_data))
     try:
         keep = quantize_int8(
             src_path, out_path, PoseCalibrationReader(cal_data, ctx.pre, cfg.calibration.batch_size, bar), cfg

@@ -25,6 +25,7 @@ from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
 from murso_edge.pipeline.registry import register_stage
 from murso_edge.precision import int8
+from murso_edge.progress import say
 from murso_edge.qat.exponent_search import ExponentSearch
 from murso_edge.qat.scheme import QatScheme
 from murso_edge.train.finetune import FinetuneOptim, FitSettings, after_the_end, check_end_state, finetune_model
@@ -159,6 +160,7 @@ def train_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> tupl
     torch.manual_seed(ctx.seed)
     np.random.seed(ctx.seed)
     t0 = time.time()
+    say("qat: preparing the model (BatchNorm fold, torch.export, quantizer annotation)")
     prepared, quantizer = prepare_qat_model(model, cfg.scheme, (ctx.pre.input_height, ctx.pre.input_width))
     cal = list(_calibration(ctx, cfg))  # read once: the exponent search scores on the same images
     n_cal = calibrate(prepared, cal, cfg.observer_ema)
@@ -216,6 +218,7 @@ def run_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> StageO
     torch_metrics = ctx.evaluate_torch(fq, f"{name} (torch fake-quant)")
     meta = dataclasses.replace(ctx.meta, model=model.config)
     path = ctx.stage_dir / artifact_filename(name)
+    say(f"qat: converting and exporting {path.name} (convert_pt2e, dynamo ONNX exporter)")
     export_qdq(convert(fq.graph), meta, path)
     check = describe_qdq(path)
     details["artifact"] = {
