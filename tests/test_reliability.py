@@ -74,17 +74,39 @@ def tree(folder: Path) -> dict[str, str]:
 
 
 def litter(folder: Path) -> list[str]:
-    """Staging folders, old versions, temp files and migration journals anywhere under ``folder``."""
+    """Staging folders, previous outputs, temp files, journals and stale listings anywhere under ``folder``."""
     found = []
     for p in Path(folder).rglob("*"):
         n = p.name
-        if n.endswith(".murso-tmp") or n.startswith(("stage-", "link-", "legacy-")) or n == "migrating.json":
+        if n.endswith(".murso-tmp") or n.startswith(("stage-", "link-", "legacy-", "old-", "v-")):
+            found.append(str(p))
+        if n in ("migrating.json", "publishing.json"):
             found.append(str(p))
         if n.endswith(".murso-edge") and p.is_dir():
-            versions = [q for q in p.iterdir() if q.is_dir()]
-            if len(versions) > 1:
-                found.append(f"{p}: {len(versions)} versions")
+            listings = [q for q in p.iterdir() if q.name.startswith("out-")]
+            if len(listings) > 1:
+                found.append(f"{p}: {len(listings)} listings")
     return found
+
+
+def state_entries(out: Path) -> list[str]:
+    """What the state folder of a published output holds: the lock and the one listing of the folder at ``out``."""
+    return sorted("out-*.json" if n.startswith("out-") else n for n in os.listdir(state_dir(out)))
+
+
+def link_style_output(out: Path, tag: str) -> Path:
+    """An output as murso-edge published it before issue 23: a symlink to ``.NAME.murso-edge/v-<ns>-<pid>/``."""
+    from murso_edge.io import OUTPUT_FORMAT
+
+    st = state_dir(out)
+    version = st / "v-1-99999999"
+    version.mkdir(parents=True)
+    fake_quantize(version, tag)
+    listing = {"format": OUTPUT_FORMAT, "kind": "quantize", "files": sorted(os.listdir(version))}
+    (st / f"{version.name}.json").write_text(json.dumps(listing))
+    (st / "lock").write_text("")
+    out.symlink_to(f"{st.name}/{version.name}")
+    return version
 
 
 def fake_quantize(stage: Path, tag: str) -> None:
@@ -163,11 +185,10 @@ def test_own_output_replaced_without_litter(tmp_path, record):
     publish(out, "v1")
     publish(out, "v2")
     assert tag_of(out) == "v2" and not litter(tmp_path)
-    st = state_dir(out)
-    assert sorted(os.listdir(tmp_path)) == sorted([out.name, st.name])
-    version = current_version(out)
-    assert version is not None and sorted(os.listdir(st)) == sorted(["lock", version.name, f"{version.name}.json"])
-    record("re-run over its own output", 0, "-", "new output complete, no litter")
+    assert out.is_dir() and not out.is_symlink() and current_version(out) == out
+    assert sorted(os.listdir(tmp_path)) == sorted([out.name, state_dir(out).name])
+    assert state_entries(out) == ["lock", "out-*.json"]
+    record("re-run over its own output", 0, "-", "new output complete (a real folder), no litter")
 
 
 def test_user_file_inside_own_output_refused(tmp_path, record):
@@ -202,8 +223,37 @@ def test_legacy_plain_output_migrated(tmp_path, record, monkeypatch, exchange):
     (out / "gate-zu3eg").mkdir()
     (out / "gate-zu3eg" / "gate.json").write_text("{}")
     publish(out, "new")
-    assert out.is_symlink() and tag_of(out) == "new" and not litter(tmp_path)
-    record(f"legacy plain output folder ({'exchange' if exchange else 'journal'})", 0, "-", "migrated, no litter")
+    assert out.is_dir() and not out.is_symlink() and tag_of(out) == "new" and not litter(tmp_path)
+    assert state_entries(out) == ["lock", "out-*.json"]
+    record(f"legacy plain output folder ({'exchange' if exchange else 'journal'})", 0, "-", "replaced, no litter")
+
+
+@pytest.mark.parametrize("exchange", [True, False])
+def test_link_style_output_migrated_to_a_folder(tmp_path, record, monkeypatch, exchange):
+    """An output published as a symlink (murso-edge before issue 23) becomes a real folder on the next run."""
+    import murso_edge.io as mio
+
+    if not exchange:
+        monkeypatch.setattr(mio, "_renameat2_exchange", lambda a, b: False)
+    out = tmp_path / "int8"
+    link_style_output(out, "linked")
+    assert out.is_symlink() and tag_of(out) == "linked"
+    publish(out, "new")
+    assert out.is_dir() and not out.is_symlink() and tag_of(out) == "new" and not litter(tmp_path)
+    assert state_entries(out) == ["lock", "out-*.json"]
+    assert sorted(os.listdir(tmp_path)) == sorted([out.name, state_dir(out).name])
+    how = "exchange" if exchange else "journal"
+    record(f"link-style output of murso-edge <= issue 23 ({how})", 0, "-", "now a real folder, no litter")
+
+
+def test_user_file_in_link_style_output_refused(tmp_path, record):
+    out = tmp_path / "int8"
+    version = link_style_output(out, "linked")
+    (version / "notes.txt").write_text("mine")
+    with pytest.raises(UserError, match="holds notes.txt, which murso-edge did not write"):
+        publish(out, "new")
+    assert out.is_symlink() and tag_of(out) == "linked" and (out / "notes.txt").read_text() == "mine"
+    record("user file added to a link-style output", 2, "holds notes.txt, which murso-edge did not write", "intact")
 
 
 def test_legacy_output_with_user_file_refused(tmp_path, record):
@@ -218,16 +268,41 @@ def test_legacy_output_with_user_file_refused(tmp_path, record):
 
 
 def test_interrupted_migration_journal_completed(tmp_path, record):
-    """A kill between the two renames of the journalled migration: the next run puts the link back first."""
+    """The link-style implementation killed between its two renames: the next run moves the version into place."""
     out = tmp_path / "int8"
-    publish(out, "v1")
-    version = current_version(out)
-    out.unlink()  # the state a SIGKILL between 'move old away' and 'link new' leaves
+    version = link_style_output(out, "v1")
+    out.unlink()  # the state a SIGKILL between 'move old away' and 'link new' left
     (state_dir(out) / "migrating.json").write_text(json.dumps({"version": version.name}))
     with pytest.raises(RuntimeError), staged_dir(out):
         raise RuntimeError("fails after recovery")
-    assert tag_of(out) == "v1" and not litter(tmp_path)
-    record("kill during journalled migration, next run fails", 1, "(writer's own error)", "previous output restored")
+    assert tag_of(out) == "v1" and out.is_dir() and not out.is_symlink() and not litter(tmp_path)
+    record("kill during a link-style migration, next run fails", 1, "(writer's own error)", "output restored")
+
+
+@pytest.mark.parametrize("renamed", [0, 1])
+def test_kill_between_fallback_renames_completed(tmp_path, record, renamed):
+    """Without RENAME_EXCHANGE a publish is two renames under a journal: a SIGKILL before the first leaves the old
+    output (the stage is swept), one between them leaves no ``out``, and the next run puts the new one in place
+    before anything else, even if that run then fails."""
+    import murso_edge.io as mio
+
+    out = tmp_path / "int8"
+    publish(out, "v1")
+    st = state_dir(out)
+    stage = st / "stage-99999999-0000000a"
+    stage.mkdir()
+    fake_quantize(stage, "v2")
+    mio._write_meta(st, stage, {"format": mio.OUTPUT_FORMAT, "kind": "quantize", "files": sorted(os.listdir(stage))})
+    old = st / "old-99999999-0000000b"
+    (st / "publishing.json").write_text(json.dumps({"new": stage.name, "old": old.name}))
+    if renamed:
+        os.rename(out, old)  # the state a SIGKILL between the two renames leaves
+    with pytest.raises(RuntimeError), staged_dir(out):
+        raise RuntimeError("fails after recovery")
+    assert tag_of(out) == ("v2" if renamed else "v1") and not litter(tmp_path)
+    assert state_entries(out) == ["lock", "out-*.json"]
+    when = "between the two renames" if renamed else "before the first rename"
+    record(f"kill {when} of a fallback publish", 1, "(writer's own error)", f"{'new' if renamed else 'old'} output")
 
 
 @pytest.mark.parametrize("exc", [RuntimeError("boom"), KeyboardInterrupt()])
@@ -667,8 +742,8 @@ def test_evaluate_json_over_model_refused(tiny_checkpoint, tmp_path, record):
     before = model.read_bytes()
     code, out = cli("evaluate", "--model", model, "--n", "2", "--json", model)
     line = one_error_line(out)
-    assert code == 2 and "the output is the input" in line and model.read_bytes() == before
-    record("evaluate --json names the model", code, "the output is the input ...", "model intact")
+    assert code == 2 and "--json would replace the input" in line and model.read_bytes() == before
+    record("evaluate --json names the model", code, "--json would replace the input ...", "model intact")
 
 
 def test_calibration_size_bounded(tmp_path, record):

@@ -1,11 +1,14 @@
 """Loading YAML recipes into typed (pydantic) configs, with one-line errors naming the file and the field.
 
 A recipe is user input: an unknown key, a wrong type or a missing file must say which file, which field path and
-what was expected, so that a CI log line is enough to fix it.
+what was expected, so that a CI log line is enough to fix it. The shared readers (:func:`read_yaml`,
+:func:`read_json`) also bound how deeply a document may nest (:data:`MAX_NESTING`): a hostile ``[[[[...]]]]`` would
+otherwise end in a ``RecursionError`` traceback in the parser or in whatever walks the result next.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -15,6 +18,47 @@ from pydantic import BaseModel, ValidationError
 from murso_edge.errors import UserError
 
 T = TypeVar("T", bound=BaseModel)
+MAX_NESTING = 64  # levels of mappings/lists; murso-edge's own files use fewer than 10
+
+
+def check_nesting(data: Any, source: Path | str, limit: int = MAX_NESTING) -> None:
+    """Refuse a document nested deeper than ``limit`` levels (or referring to itself through a YAML alias).
+
+    Iterative, so that the check itself cannot overflow the stack; a node shared through aliases is walked once
+    per depth it is reached at, so an alias bomb is cheap too.
+    """
+    deepest: dict[int, int] = {}
+    stack: list[tuple[Any, int]] = [(data, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if not isinstance(node, (dict, list, tuple)):
+            continue
+        if depth > limit:
+            raise UserError(f"{source}: nested deeper than {limit} levels (or refers to itself); refusing to read it")
+        if deepest.get(id(node), 0) >= depth:
+            continue
+        deepest[id(node)] = depth
+        stack.extend((child, depth + 1) for child in (node.values() if isinstance(node, dict) else node))
+
+
+def read_json(path: Path | str, what: str = "JSON file") -> Any:
+    """A JSON document a user hands us (a report, labels): noted as an input, one line for every way it is bad."""
+    from murso_edge.io import note_input
+
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"{p}: {what} not found")
+    note_input(p)
+    try:
+        data = json.loads(p.read_bytes().decode("utf-8-sig"))
+    except UnicodeDecodeError:
+        raise UserError(f"{p}: not a text (UTF-8) {what}") from None
+    except json.JSONDecodeError as exc:
+        raise UserError(f"{p}: not a valid {what} (JSON error at line {exc.lineno})") from None
+    except RecursionError:
+        raise UserError(f"{p}: nested deeper than {MAX_NESTING} levels; refusing to read it") from None
+    check_nesting(data, p)
+    return data
 
 
 def _format_validation(path: Path | str, err: ValidationError) -> str:
@@ -51,6 +95,9 @@ def read_yaml(path: Path | str) -> dict[str, Any]:
         mark = getattr(exc, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""
         raise UserError(f"{p}: not valid YAML{where}") from None
+    except RecursionError:  # the composer recurses once per level
+        raise UserError(f"{p}: nested deeper than {MAX_NESTING} levels; refusing to read it") from None
+    check_nesting(data, p)
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -83,8 +130,9 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> 
             raise UserError(f"--set {item!r}: empty field path")
         try:
             value = yaml.safe_load(raw)
-        except yaml.YAMLError:
+        except (yaml.YAMLError, RecursionError):
             raise UserError(f"--set {item!r}: the value is not valid YAML") from None
+        check_nesting(value, f"--set {key}")
         node: Any = data
         for part in parts[:-1]:
             node = _child(node, part, key, source, create=True)

@@ -7,24 +7,29 @@
 
 ``staged_dir(out, inputs)``
     yields an empty staging folder; when the block succeeds it becomes ``out`` with **one** atomic operation. ``out``
-    is a symbolic link to a complete version inside the hidden sibling ``.NAME.murso-edge/`` (``v-<ns>-<pid>/``),
-    and publishing replaces that link with ``os.replace`` of a new link, so a SIGKILL at any instant leaves either the
-    complete previous output or the complete new one, never neither. The sibling holds a lock file
-    (``fcntl.flock``: a second concurrent writer fails at once with "another murso-edge run is writing OUT"), the
-    current version and its listing; anything else found there (staging folders and old versions of killed runs)
-    is removed by the next run, under the lock.
+    is a real folder (``cp -r``, ``rsync -a`` and ``tar`` copy it as one); the hidden sibling ``.NAME.murso-edge/``
+    holds the lock, the staging folder and the listing of the published folder (``out-<dev>-<inode>.json``: named by
+    the folder's inode, which the publishing rename keeps, so the listing always describes whichever folder is at
+    ``out``). Publishing is a rename where ``out`` does not exist, else one ``renameat2(RENAME_EXCHANGE)`` of the
+    stage and the previous output, so a SIGKILL at any instant leaves either the complete previous output or the
+    complete new one, never neither. Where the kernel or file system has no exchange, it is two renames with a
+    journal (``publishing.json``) that the next run completes before anything else. The lock (``fcntl.flock``: a
+    second concurrent writer fails at once with "another murso-edge run is writing OUT"); anything else found in
+    the sibling (staging folders, previous outputs, listings of folders gone) is removed by the next run, under it.
 
     It refuses (``UserError``, one line, exit 2) an ``out`` that is an existing file, a symbolic link it did not
     make, a non-empty folder it did not write, a folder of its own to which someone added files, an output of
     another kind (a bundle over a quantize output), and an ``out`` that is, contains or lies inside one of
     ``inputs`` (or of the paths noted with :func:`note_input` during the command). A plain folder written by an
-    older murso-edge (it holds ``report.json``, a bundle ``manifest.json`` or ``gate.json``) is migrated: swapped
-    for the link in one ``renameat2(RENAME_EXCHANGE)`` where the kernel has it, else moved with a journal that the
-    next run completes.
+    older murso-edge (it holds ``report.json``, a bundle ``manifest.json`` or ``gate.json``) and a link-style output
+    (murso-edge before issue 23 published a symbolic link to a version folder) are replaced in the same exchange.
 
-Every path the user names as an input can be noted with :func:`note_input` inside :func:`input_scope` (the CLI opens
-one per command), so that no output of that command can replace it. (The board runtime, ``runtime/board.py``,
-carries its own copy of the file helper because it must not import the toolkit.)
+Inputs and outputs of one command: inside :func:`input_scope` (the CLI opens one per command), every path the command
+reads is noted (:func:`note_input`: the CLI notes the input options, the readers note what they open) and every
+output option is claimed (:func:`claim_output`). ``atomic_write`` and ``staged_dir`` refuse a path that is a noted
+input under any name (a symbolic link, ``..``, a hard link), an existing file inside a noted input folder, or another
+output of the same command; so no option can forget the check. (The board runtime, ``runtime/board.py``, carries its
+own copy of the file helper because it must not import the toolkit.)
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ import shutil
 import signal
 import time
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
@@ -76,34 +82,55 @@ LEGACY_ARTIFACTS = frozenset(
 )
 LEGACY_MARKER = ".murso-edge-output"
 
-_INPUTS: contextvars.ContextVar[list[Path] | None] = contextvars.ContextVar("murso_edge_inputs", default=None)
-
-
 # --------------------------------------------------------------------------------------------------- inputs
+
+
+@dataclass
+class _Scope:
+    """What one command reads and writes: the inputs it noted, the outputs it claimed, inputs it updates."""
+
+    inputs: list[Path] = field(default_factory=list)
+    outputs: list[tuple[Path, str, bool]] = field(default_factory=list)  # (path, option, is a folder)
+    in_place: list[Path] = field(default_factory=list)
+
+
+_SCOPE: contextvars.ContextVar[_Scope | None] = contextvars.ContextVar("murso_edge_io_scope", default=None)
 
 
 @contextlib.contextmanager
 def input_scope() -> Iterator[None]:
-    """Collect the inputs of one command (see :func:`note_input`); outside a scope nothing is recorded."""
-    token = _INPUTS.set([])
+    """Collect the inputs and outputs of one command (see :func:`note_input`, :func:`claim_output`).
+
+    Outside a scope nothing is recorded and only the checks a caller asks for explicitly apply.
+    """
+    token = _SCOPE.set(_Scope())
     try:
         yield
     finally:
-        _INPUTS.reset(token)
+        _SCOPE.reset(token)
 
 
 def note_input(*paths: Path | str | None) -> None:
     """Record paths this command reads, so that no output of the same command may replace or contain them."""
-    noted = _INPUTS.get()
-    if noted is None:
+    scope = _SCOPE.get()
+    if scope is None:
         return
     for p in paths:
         if p is not None and str(p) and os.path.lexists(p):
-            noted.append(Path(p))
+            scope.inputs.append(Path(p))
 
 
 def noted_inputs() -> tuple[Path, ...]:
-    return tuple(_INPUTS.get() or ())
+    scope = _SCOPE.get()
+    return tuple(scope.inputs) if scope is not None else ()
+
+
+def updates_in_place(path: Path | str) -> None:
+    """Declare that this command replaces ``path`` by design although it reads it (``train --resume``'s
+    ``last.pt``): the one exception to "an output never replaces an input", and an explicit one."""
+    scope = _SCOPE.get()
+    if scope is not None:
+        scope.in_place.append(Path(path))
 
 
 def _forms(p: Path) -> tuple[Path, Path]:
@@ -115,23 +142,110 @@ def _within(child: Path, parent: Path) -> bool:
     return child != parent and parent in child.parents
 
 
+def _identity(p: Path) -> tuple[int, int] | None:
+    try:
+        st = os.stat(p)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def _same(a: Path, b: Path) -> bool:
+    """One file under two names: equal after resolving links and ``..``, or one inode (a hard link)."""
+    if any(x == y for x, y in zip(_forms(a), _forms(b))):
+        return True
+    ia = _identity(a)
+    return ia is not None and os.path.isfile(a) and ia == _identity(b)
+
+
+def _claimed_as(path: Path) -> str | None:
+    scope = _SCOPE.get()
+    for p, option, _folder in scope.outputs if scope is not None else ():
+        if _same(p, path):
+            return option
+    return None
+
+
+def _file_clash(out: Path, inputs: Iterable[Path | str]) -> str | None:
+    """How writing the file ``out`` would destroy an input (None when it would not)."""
+    scope = _SCOPE.get()
+    if scope is not None and any(_same(out, p) for p in scope.in_place):
+        return None
+    for inp in (*(Path(i) for i in inputs), *noted_inputs()):
+        if _forms(out)[0] == _forms(inp)[0]:
+            return f"the input {inp}"
+        if _forms(out)[1] == _forms(inp)[1]:
+            return f"the input {inp} (the same file under another name)"
+        if _same(out, inp):
+            return f"the input {inp} (a hard link to it)"
+        inside = any(_within(o, i) for o, i in zip(_forms(out), _forms(inp)))
+        if inside and os.path.lexists(out) and os.path.isdir(inp):
+            return f"a file inside the input folder {inp}"
+    return None
+
+
 def check_not_input(out: Path | str, inputs: Iterable[Path | str] = (), folder: bool = True) -> None:
     """Refuse an output path that is one of ``inputs`` (or a noted input), contains one, or lies inside one.
 
-    For a file output (``folder=False``) only equality counts: a report may be written next to its data.
+    A file output (``folder=False``) is refused where it is an input under another name (a symbolic link, a
+    ``..`` path, a hard link) or would replace an existing file inside an input folder (a data set's labels); a new
+    file may be written next to the data.
     """
     out = Path(out)
+    if not folder:
+        clash = _file_clash(out, inputs)
+        if clash is not None:
+            what = _claimed_as(out) or "the output"
+            raise UserError(
+                f"{out}: {what} would replace {clash}, which this command reads; refusing to write it "
+                "(choose another path)"
+            )
+        return
     for inp in (*(Path(i) for i in inputs), *noted_inputs()):
         for o, i in zip(_forms(out), _forms(inp)):
             if o == i:
                 how = "is"
-            elif folder and _within(i, o):
+            elif _within(i, o):
                 how = "contains"
-            elif folder and _within(o, i) and os.path.isdir(i):
+            elif _within(o, i) and os.path.isdir(i):
                 how = "lies inside"
             else:
                 continue
             raise UserError(f"{out}: the output {how} the input {inp}; refusing to write there (choose another path)")
+
+
+def claim_output(path: Path | str, option: str | None = None, folder: bool = False) -> Path:
+    """Declare an output of this command before any work (the CLI does it for every output option).
+
+    Refuses a file output that would replace an input (:func:`check_not_input`), a folder where a file goes, a
+    file in a parent's place, two outputs of one command on one path (``release --out m.pt --card-md m.pt``) and
+    a file output inside a folder output of the same command. ``option`` names the output in messages
+    (``--card-md``); None re-claims a path already claimed (a writer checking the path its caller declared).
+    Returns the path.
+    """
+    path = Path(path)
+    scope = _SCOPE.get()
+    claims = scope.outputs if scope is not None else []
+    if option is None:
+        option = next((o for p, o, _f in claims if _same(path, p)), "the output folder" if folder else "the output")
+    for other, other_option, other_folder in claims:
+        if other_option == option:
+            continue
+        if _same(path, other):
+            raise UserError(
+                f"{path}: {option} and {other_option} name the same file; refusing to write one over the other "
+                "(give each output its own path)"
+            )
+        if (folder or other_folder) and any(
+            _within(o, i) or _within(i, o) for o, i in zip(_forms(path), _forms(other))
+        ):
+            raise UserError(f"{path}: {option} and {other_option} ({other}) overlap; give each output its own path")
+    if scope is not None and not any(o == option and _same(path, p) for p, o, _f in claims):
+        claims.append((path, option, folder))
+    if folder:
+        check_not_input(path)
+        return path
+    return guard_output_file(path)
 
 
 def guard_output_file(path: Path | str, inputs: Iterable[Path | str] = ()) -> Path:
@@ -238,6 +352,7 @@ def _reraise_naming(exc: OSError, path: Path) -> None:
 def atomic_write(path: Path | str, mode: str = "w", **kwargs: Any) -> Iterator[IO]:
     """Open a temporary file beside ``path``; on success it replaces ``path``, on any error or signal it is deleted."""
     path = Path(path)
+    check_not_input(path, folder=False)
     path.parent.mkdir(parents=True, exist_ok=True)
     sweep_stale_tmp(path.parent)
     tmp = path.parent / _tmp_name(path.name)
@@ -260,14 +375,31 @@ def atomic_write(path: Path | str, mode: str = "w", **kwargs: Any) -> Iterator[I
 
 
 def state_dir(out: Path | str) -> Path:
-    """The hidden sibling that holds ``out``'s versions and lock."""
+    """The hidden sibling that holds ``out``'s lock, listing and staging."""
     out = Path(out)
     return out.parent / f".{out.name}{STATE_SUFFIX}"
 
 
-def current_version(out: Path | str) -> Path | None:
-    """The version folder ``out`` points at, if ``out`` is a murso-edge output link; else None."""
-    out = Path(out)
+def _meta_path(state: Path, folder: Path) -> Path | None:
+    """Where the listing of the folder now at ``folder`` is kept: named by its inode, which a rename keeps."""
+    try:
+        st = os.stat(folder, follow_symlinks=False)
+    except OSError:
+        return None
+    return state / f"out-{st.st_dev}-{st.st_ino}.json"
+
+
+def _own_meta(out: Path) -> dict[str, Any] | None:
+    """The recorded listing of ``out`` if it is a real folder murso-edge published (else None)."""
+    if out.is_symlink() or not out.is_dir():
+        return None
+    meta_path = _meta_path(state_dir(out), out)
+    meta = _read_json(meta_path) if meta_path is not None and meta_path.is_file() else None
+    return meta if isinstance(meta, dict) and meta.get("format") == OUTPUT_FORMAT else None
+
+
+def _link_version(out: Path) -> Path | None:
+    """The version folder of a link-style output (murso-edge <= issue 23 published a link to it); else None."""
     if not out.is_symlink():
         return None
     target = os.readlink(out)
@@ -277,6 +409,17 @@ def current_version(out: Path | str) -> Path | None:
         return None
     version = state / parts[1]
     return version if version.is_dir() else None
+
+
+def current_version(out: Path | str) -> Path | None:
+    """The folder holding ``out``'s current complete content if ``out`` is a murso-edge output; else None.
+
+    That is ``out`` itself for a published folder, or the version folder a link-style output points at.
+    """
+    out = Path(out)
+    if out.is_symlink():
+        return _link_version(out)
+    return out if _own_meta(out) is not None else None
 
 
 def _listing(root: Path) -> list[str]:
@@ -342,7 +485,9 @@ def _is_own_entry(entry: Path) -> bool:
     if legacy and legacy["name"] in LEGACY_ARTIFACTS:
         return True
     if entry.is_symlink():
-        return current_version(entry) is not None
+        return _link_version(entry) is not None
+    if _own_meta(entry) is not None:
+        return True
     if not entry.is_dir() or kind_of(entry) != "gate":
         return False
     return all(p.name in LEGACY_ARTIFACTS or _TMP_RE.match(p.name) for p in entry.iterdir())
@@ -381,7 +526,10 @@ def _version_meta(version: Path) -> dict[str, Any] | None:
 
 
 def _existing_kind(out: Path) -> str | None:
-    version = current_version(out)
+    own = _own_meta(out)
+    if own is not None:
+        return own.get("kind") or kind_of(out)
+    version = _link_version(out)
     if version is not None:
         meta = _version_meta(version) or {}
         return meta.get("kind") or kind_of(version)
@@ -392,7 +540,7 @@ def _check_target(out: Path, overwrite: bool) -> None:
     """Refuse what must not be replaced; everything accepted here is murso-edge's own (or empty)."""
     hint = "choose another output or move it away"
     if out.is_symlink():
-        version = current_version(out)
+        version = _link_version(out)
         if version is None:
             raise UserError(f"{out}: is a symbolic link murso-edge did not create; refusing to replace it ({hint})")
         meta = _version_meta(version)
@@ -404,6 +552,12 @@ def _check_target(out: Path, overwrite: bool) -> None:
         return
     if not out.is_dir():
         raise UserError(f"{out}: an existing file is where the output folder would go; refusing to replace it ({hint})")
+    own = _own_meta(out)
+    if own is not None:
+        foreign = None if overwrite else _foreign_entry(out, set(own.get("files", [])))
+        if foreign is not None:
+            raise UserError(f"{out}: holds {foreign}, which murso-edge did not write; refusing to replace it ({hint})")
+        return
     entries = list(out.iterdir())
     if not entries or overwrite:
         return
@@ -466,22 +620,51 @@ def _rmtree(path: Path) -> None:
 
 
 def _recover(out: Path, state: Path) -> None:
-    """Finish a legacy migration cut short (journal present, ``out`` missing): point ``out`` at its version."""
+    """Finish a publish cut short between its two renames (the fallback without an atomic exchange).
+
+    ``publishing.json`` names the complete new folder and where the previous output was moved; with ``out``
+    missing, the new one is put in place (or, if it is gone, the previous one back). ``migrating.json`` is the
+    journal of the link-style implementation: its version folder is moved into place as a real folder.
+    """
+    journal = _read_json(state / "publishing.json")
+    if isinstance(journal, dict) and not os.path.lexists(out):
+        for name in (journal.get("new"), journal.get("old")):
+            cand = state / str(name or "")
+            if name and re.match(r"^(stage|old)-\d+-[0-9a-f]+$", str(name)) and os.path.lexists(cand):
+                os.rename(cand, out)
+                break
+    (state / "publishing.json").unlink(missing_ok=True)
     journal = _read_json(state / "migrating.json")
-    if not isinstance(journal, dict):
-        return
-    target = state / str(journal.get("version", ""))
-    if not os.path.lexists(out) and _VERSION_RE.match(target.name) and target.is_dir():
-        link = state / f"link-{os.getpid()}-{secrets.token_hex(4)}"
-        os.symlink(f"{state.name}/{target.name}", link)
-        os.replace(link, out)
+    if isinstance(journal, dict) and not os.path.lexists(out):
+        target = state / str(journal.get("version", ""))
+        meta = _version_meta(target) if _VERSION_RE.match(target.name) and target.is_dir() else None
+        if meta is not None:
+            _write_meta(state, target, meta)
+            os.rename(target, out)
     (state / "migrating.json").unlink(missing_ok=True)
 
 
+def _write_meta(state: Path, folder: Path, meta: dict[str, Any]) -> None:
+    meta_path = _meta_path(state, folder)
+    assert meta_path is not None
+    with atomic_write(meta_path) as f:
+        json.dump(meta, f, indent=1)
+
+
 def _sweep(out: Path, state: Path) -> None:
-    """Remove everything in the state folder except the lock and the current version (caller holds the lock)."""
-    current = current_version(out)
-    keep = {"lock"} | ({current.name, f"{current.name}.json"} if current is not None else set())
+    """Remove everything in the state folder but the lock and the current listing (caller holds the lock).
+
+    That is staging folders and previous outputs of killed or finished runs, listings of folders gone, and the
+    version folders of a link-style output once it has been replaced by a real folder.
+    """
+    keep = {"lock"}
+    version = _link_version(out)
+    if version is not None:
+        keep |= {version.name, f"{version.name}.json"}
+    elif _own_meta(out) is not None:
+        meta_path = _meta_path(state, out)
+        assert meta_path is not None
+        keep.add(meta_path.name)
     for entry in state.iterdir():
         if entry.name not in keep:
             _rmtree(entry)
@@ -549,8 +732,14 @@ def _fsync_dir(folder: Path) -> None:
 
 
 def _publish(out: Path, state: Path, stage: Path, kind: str | None) -> None:
-    """Make the complete stage the current version with one atomic rename of a link (or one exchange)."""
-    version = state / f"v-{time.time_ns()}-{os.getpid()}"
+    """Make the complete stage the output folder ``out`` in one atomic step.
+
+    The listing is recorded first, under the stage's inode (a rename keeps it), so whichever folder is at ``out``
+    after a SIGKILL has its own listing. Then: a rename where ``out`` does not exist; otherwise one
+    ``renameat2(RENAME_EXCHANGE)`` of the stage and the previous output (a folder, or the link of the link-style
+    implementation), which leaves the previous one in the state folder for the sweep. Where the kernel or the file
+    system has no exchange, two renames with a journal (``publishing.json``) that the next run completes.
+    """
     meta = {
         "format": OUTPUT_FORMAT,
         "kind": kind,
@@ -558,22 +747,19 @@ def _publish(out: Path, state: Path, stage: Path, kind: str | None) -> None:
         "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "pid": os.getpid(),
     }
-    with atomic_write(state / f"{version.name}.json") as f:
-        json.dump(meta, f, indent=1)
-    link = state / f"link-{os.getpid()}-{secrets.token_hex(4)}"
+    _write_meta(state, stage, meta)
     with _signals_deferred():
-        stage.rename(version)
-        os.symlink(f"{state.name}/{version.name}", link)
-        if out.is_dir() and not out.is_symlink():  # an empty, legacy or --overwrite'd plain folder
-            if not _renameat2_exchange(link, out):
-                with atomic_write(state / "migrating.json") as f:
-                    json.dump({"version": version.name}, f)
-                out.rename(state / f"legacy-{os.getpid()}")
-                os.replace(link, out)
-                (state / "migrating.json").unlink(missing_ok=True)
-        else:
-            os.replace(link, out)
+        if not os.path.lexists(out):
+            os.rename(stage, out)
+        elif not _renameat2_exchange(stage, out):
+            old = state / f"old-{os.getpid()}-{secrets.token_hex(4)}"
+            with atomic_write(state / "publishing.json") as f:
+                json.dump({"new": stage.name, "old": old.name}, f)
+            os.rename(out, old)
+            os.rename(stage, out)
+            (state / "publishing.json").unlink(missing_ok=True)
         _fsync_dir(out.parent)
+        _fsync_dir(state)
 
 
 @contextlib.contextmanager
@@ -590,6 +776,7 @@ def staged_dir(
     out = Path(out)
     if out.name in ("", ".", ".."):
         raise UserError(f"{out}: not a usable output folder name")
+    claim_output(out, folder=True)
     inputs = tuple(inputs)
     check_not_input(out, inputs)
     _check_target(out, overwrite)
@@ -614,7 +801,8 @@ def staged_dir(
             raise
         finally:
             _drop_state_if_unused(out, state)
-        _sweep(out, state)
+        if state.is_dir():
+            _sweep(out, state)
 
 
 def _drop_state_if_unused(out: Path, state: Path) -> None:

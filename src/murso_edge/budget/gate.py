@@ -74,7 +74,7 @@ def _report(path: Path) -> dict[str, Any]:
         raise UserError(f"{path}: report not found")
     try:
         rep = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError, RecursionError) as exc:
         raise UserError(f"{path}: malformed report ({type(exc).__name__})") from None
     if not isinstance(rep, dict):
         raise UserError(f"{path}: malformed report: not a JSON object")

@@ -9,7 +9,10 @@ Every command is wrapped in :func:`user_errors`, which
   file is cleaned up by its context manager, and the command ends with ``murso-edge: interrupted`` and exit 130
   (143 for SIGTERM);
 - opens an :func:`murso_edge.io.input_scope` in which the command's input options (``--model``, ``--recipe``,
-  ``--data``, ...) are noted, so that no output of the command can replace or contain them.
+  ``--data``, ``--target``, ...) and the running program are noted as inputs and its output options (``--out``,
+  ``--json``, ``--submission``, ``--card-md``, ``--curve``, ``--out-dir``) are claimed as outputs, before the
+  command runs: an output that would replace an input (under any name: a link, ``..``, a hard link) or another
+  output of the same command is refused at once, and every later file write checks the same (``murso_edge.io``).
 
 Unexpected exceptions keep their traceback: they are bugs, and the traceback is the bug report.
 """
@@ -21,7 +24,9 @@ import errno
 import functools
 import inspect
 import json
+import os
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -30,7 +35,7 @@ from typing import Any, TypeVar
 import typer
 
 from murso_edge.errors import Terminated, UserError
-from murso_edge.io import atomic_write, guard_output_file, input_scope, note_input
+from murso_edge.io import atomic_write, claim_output, input_scope, note_input
 
 F = TypeVar("F", bound=Callable[..., Any])
 EXIT_USER_ERROR = 2
@@ -63,9 +68,34 @@ USER_ERRNOS = frozenset(
 )
 # options that name files or folders a command reads (``submission`` is an input of ``score`` only)
 INPUT_OPTIONS = frozenset(
-    {"model", "recipe", "checkpoint", "data", "labels", "reference", "report", "budget", "scene_from", "resume_from"}
+    {
+        "model",
+        "recipe",
+        "checkpoint",
+        "data",
+        "labels",
+        "reference",
+        "report",
+        "budget",
+        "scene_from",
+        "resume_from",
+        "target",
+        "targets",
+        "sign_key",
+    }
 )
 INPUT_OPTIONS_BY_COMMAND = {"score": frozenset({"submission"})}
+# options that name outputs, with the flag that names them in messages; some commands' outputs are folders
+OUTPUT_OPTIONS = {
+    "out": "--out",
+    "json_out": "--json",
+    "submission": "--submission",
+    "card_md": "--card-md",
+    "curve": "--curve",
+    "out_dir": "--out-dir",
+}
+NOT_OUTPUTS_BY_COMMAND = {"score": frozenset({"submission"})}
+FOLDER_OUTPUTS = frozenset({("synth", "out"), ("gate", "out_dir"), ("export", "out")})
 
 
 def fail(message: str, code: int = EXIT_USER_ERROR) -> None:
@@ -104,17 +134,34 @@ def sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+def _running_program() -> list[Path]:
+    """The script being run and the murso_edge package: an output must never replace the code that writes it."""
+    import murso_edge
+
+    found = [Path(murso_edge.__file__).parent]
+    if sys.argv and sys.argv[0] and os.path.isfile(sys.argv[0]):
+        found.append(Path(sys.argv[0]))
+    return found
+
+
 def _note_inputs(fn: Callable[..., Any], args: tuple, kwargs: dict[str, Any]) -> None:
+    """Note the command's input options and claim its output options (inputs first, so claims check them)."""
+    note_input(*_running_program())
     try:
         bound = inspect.signature(fn).bind_partial(*args, **kwargs)
     except TypeError:
         return
-    names = INPUT_OPTIONS | INPUT_OPTIONS_BY_COMMAND.get(fn.__name__, frozenset())
+    command = fn.__name__
+    names = INPUT_OPTIONS | INPUT_OPTIONS_BY_COMMAND.get(command, frozenset())
     for name, value in bound.arguments.items():
         if name in names and isinstance(value, (str, Path)):
             note_input(value)
         elif name in names and isinstance(value, (list, tuple)):
             note_input(*(v for v in value if isinstance(v, (str, Path))))
+    outputs = {k: v for k, v in OUTPUT_OPTIONS.items() if k not in NOT_OUTPUTS_BY_COMMAND.get(command, frozenset())}
+    for name, value in bound.arguments.items():
+        if name in outputs and isinstance(value, (str, Path)):
+            claim_output(value, outputs[name], folder=(command, name) in FOLDER_OUTPUTS)
 
 
 def user_errors(fn: F) -> F:
@@ -144,7 +191,7 @@ def user_errors(fn: F) -> F:
 
 def write_json_atomic(path: Path | str, obj: Any) -> None:
     """A JSON output (``--json``): never over one of the command's inputs, never half written."""
-    guard_output_file(path)
+    claim_output(path)
     with atomic_write(path) as f:
         json.dump(obj, f, indent=2, sort_keys=False)
         f.write("\n")

@@ -119,7 +119,6 @@ def evaluate(
     from murso_edge.data.sources import open_dataset
     from murso_edge.data.speed import write_submission
     from murso_edge.evaluate import predict_dataset, score_predictions
-    from murso_edge.io import guard_output_file
     from murso_edge.runtime.predictors import open_predictor
 
     if n is not None and n < 1:
@@ -128,9 +127,8 @@ def evaluate(
         raise UserError(f"--batch-size {batch_size}: expected >= 1")
     if seed is not None and (seed < 0 or data != "synthetic"):
         raise UserError(f"--seed {seed}: expected a non-negative seed, and only with --data synthetic")
-    for target in (json_out, submission):  # refuse a bad output path before the evaluation, not after it
-        if target is not None:
-            guard_output_file(target, [model, data])
+    # --json and --submission were claimed before this ran (cli.common): a path that names an input or the other
+    # output is refused before the evaluation, not after it
     predict, meta = open_predictor(model, expect_bins=bins if bins is not None else "any")
     ds = open_dataset(data, split, meta, n, seed)
     preds = predict_dataset(predict, ds, meta.preprocessing, batch_size, progress="evaluate")
@@ -207,6 +205,8 @@ def samples(
     from murso_edge.data.synthetic import check_render_size
 
     check_render_size(w, h)
+    if out.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise UserError(f"--out {out}: expected a .png or .jpg file name")
     sample_grid(out, seed, rows, cols, w, h)
     console.print(f"wrote {out}")
 
@@ -226,6 +226,9 @@ def train(
     from murso_edge.train.recipe import TrainRecipe
 
     cfg = load_config(TrainRecipe, recipe, set_)
+    from murso_edge.io import updates_in_place
+
+    updates_in_place(Path(cfg.out_dir) / "last.pt")  # the resumable state is read and replaced by design
     path = run_train(cfg, resume=resume, max_images=max_images, resume_from=resume_from)
     console.print(f"checkpoint: {path}")
 
@@ -355,6 +358,7 @@ def inspect(
 
 
 @app.command()
+@user_errors
 def gate(
     report: Path = typer.Option(..., "--report", help="report.json written by murso-edge quantize."),
     target: str = typer.Option(..., "--target", help="Target profile name (recipes/targets/) or YAML path."),
@@ -371,23 +375,30 @@ def gate(
     """Check ESA degradation, memory and estimated latency against a budget: exit 0 pass, 1 exceeded, 2 error."""
     from murso_edge.budget.gate import evaluate_gate, gate_markdown, load_budget, write_gate_outputs
     from murso_edge.budget.targets import load_target
+    from murso_edge.io import claim_output, staged_dir
 
+    summary_file = os.environ.get("GITHUB_STEP_SUMMARY")
+    if summary_file:  # appended to, not replaced; still never one of the gate's inputs or outputs
+        claim_output(summary_file, "GITHUB_STEP_SUMMARY")
     try:
         prof = load_target(target)
         bud = load_budget(budget, set_)
         g = evaluate_gate(report, prof, bud, candidate, verify)
-        default_out = (
-            report.parent / f"gate-{prof.name}"
-            if candidate is None
-            else report.parent / f"gate-{prof.name}-{g['candidate']}"
-        )
-        paths = write_gate_outputs(g, out_dir or default_out)
-    except UserError as exc:
-        typer.echo(f"murso-edge: error: gate could not evaluate: {exc}", err=True)
-        raise typer.Exit(2) from None
-    except Exception as exc:  # noqa: BLE001 - fail closed: never pass because the gate broke
-        typer.echo(f"murso-edge: error: gate could not evaluate: {type(exc).__name__}: {exc}", err=True)
-        raise typer.Exit(2) from None
+    except (UserError, OSError):
+        raise  # one line, exit 2, from user_errors (an OS error on a user's path names the path)
+    except Exception as exc:  # noqa: BLE001 - fail closed: never pass, nor read as "exceeded", because the gate broke
+        raise UserError(f"gate could not evaluate: {type(exc).__name__}: {exc}") from None
+    default_out = (
+        report.parent / f"gate-{prof.name}"
+        if candidate is None
+        else report.parent / f"gate-{prof.name}-{g['candidate']}"
+    )
+    out = out_dir or default_out
+    # a folder of its own, published like every output folder: never over a folder of other files (docs/), never
+    # into another output (a quantize output's own files), never half written
+    with staged_dir(out, inputs=[report], kind="gate") as stage:
+        written = write_gate_outputs(g, stage)
+    paths = {name: out / name for name in written}
     t = Table(
         title=f"gate on {prof.name}, candidate {g['candidate']} ({g['precision']}): "
         f"{'PASSED' if g['passed'] else 'FAILED'}"
@@ -406,10 +417,30 @@ def gate(
         )
     console.print(t)
     console.print(f"{g['note']}; wrote {', '.join(str(p) for p in paths.values())}")
-    if os.environ.get("GITHUB_STEP_SUMMARY"):
-        with open(os.environ["GITHUB_STEP_SUMMARY"], "a") as f:
-            f.write(gate_markdown(g))
+    if summary_file:
+        _append_summary(summary_file, gate_markdown(g))
     raise typer.Exit(0 if g["passed"] else 1)
+
+
+def _append_summary(path: str, text: str) -> None:
+    """Append the gate table to the CI job summary; a summary that cannot be written is a warning, not a verdict.
+
+    The verdict is the exit code and gate.json/junit.xml, already written: turning a pass into an error (or a
+    failure into "could not evaluate") because a cosmetic summary could not be appended would misreport the gate.
+    """
+    from murso_edge.cli.common import os_error_message
+
+    try:
+        with open(path, "a") as f:
+            f.write(text)
+    except OSError as exc:
+        if exc.filename is None:
+            exc.filename = path
+        typer.echo(
+            f"murso-edge: warning: GITHUB_STEP_SUMMARY: could not append the gate table ({os_error_message(exc)}); "
+            "the gate's result stands",
+            err=True,
+        )
 
 
 @app.command("fit-table")
@@ -520,12 +551,11 @@ def release(
     card_md: Path | None = typer.Option(None, "--card-md", help="Write the model card as Markdown here."),
 ) -> None:
     """Ship a trained checkpoint: weights-only model file, a measured model card (<out>.card.json), a curve."""
-    from murso_edge.io import atomic_write, check_not_input
+    from murso_edge.io import atomic_write, claim_output
     from murso_edge.train.release import release as do_release
 
-    for target in (out, curve, card_md):
-        if target is not None:
-            check_not_input(target, [checkpoint], folder=False)
+    # --out, --curve and --card-md were claimed by cli.common; the card beside the model is an output too
+    claim_output(out.with_suffix(".card.json"), f"--out's model card ({out.with_suffix('.card.json').name})")
     card = do_release(checkpoint, out, n, curve)
     if card_md is not None:
         from murso_edge.train.release import card_markdown

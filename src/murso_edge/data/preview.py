@@ -9,6 +9,7 @@ import numpy as np
 
 from murso_edge.data.geometry import TANGO_KEYPOINTS, Camera, project
 from murso_edge.data.synthetic import SceneSpec, SyntheticDataset
+from murso_edge.io import atomic_write
 
 
 def sample_grid(
@@ -27,5 +28,9 @@ def sample_grid(
         tiles.append(tile)
     grid = np.vstack([np.hstack(tiles[r * cols : (r + 1) * cols]) for r in range(rows)])
     out.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out), grid)
+    ok, buf = cv2.imencode(Path(out).suffix or ".png", grid)
+    if not ok:
+        raise RuntimeError(f"could not encode {out}")
+    with atomic_write(out, "wb") as f:  # never half a picture, never over an input (murso_edge.io)
+        f.write(buf.tobytes())
     return out

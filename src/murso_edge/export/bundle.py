@@ -60,7 +60,7 @@ def export_bundle(
         raise UserError(f"{report_path}: no report; run 'murso-edge quantize --recipe ...' first")
     try:
         report = json.loads(report_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:  # RecursionError: nested too deeply
         raise UserError(f"{report_path}: malformed report ({type(exc).__name__})") from None
     if not isinstance(report, dict):
         raise UserError(f"{report_path}: malformed report: not a JSON object")

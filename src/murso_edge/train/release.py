@@ -16,6 +16,7 @@ from murso_edge.data.sources import open_dataset
 from murso_edge.data.synthetic import SPLIT_SEEDS
 from murso_edge.errors import UserError
 from murso_edge.evaluate import evaluate_predictor, torch_predictor
+from murso_edge.io import atomic_write
 from murso_edge.metrics import summary
 from murso_edge.model.checkpoint import load_checkpoint, save_checkpoint
 from murso_edge.model.ursonet import count_parameters
@@ -45,9 +46,11 @@ def plot_curve(log: list[dict[str, Any]], out: Path, title: str) -> None:
         a.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_write(out, "wb") as f:  # never half a PNG, never over an input (murso_edge.io)
+            fig.savefig(f, dpi=110, format="png")
+    finally:
+        plt.close(fig)
 
 
 def release(src: Path, out: Path, n_test: int = 500, curve: Path | None = None) -> dict[str, Any]:
@@ -86,7 +89,8 @@ def release(src: Path, out: Path, n_test: int = 500, curve: Path | None = None) 
         "learning_curve": log,
         "command": f"murso-edge evaluate --model {out} --data synthetic --split test --n {n_test}",
     }
-    (out.with_suffix(".card.json")).write_text(json.dumps(card, indent=2) + "\n")
+    with atomic_write(out.with_suffix(".card.json")) as f:
+        f.write(json.dumps(card, indent=2) + "\n")
     if curve is not None and log:
         plot_curve(log, curve, f"{out.stem}: validation (synthetic val split, {len(log)} points)")
     return card
