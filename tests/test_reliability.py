@@ -1128,3 +1128,351 @@ def test_quantize_output_over_model_folder_refused(tiny_checkpoint, tmp_path, re
     line = one_error_line(out)
     assert code == 2 and str(models) in line and tree(models) == before and not litter(tmp_path)
     record("quantize with output: models", code, line.removeprefix("murso-edge: error: ")[:100], "models intact")
+
+
+# ----------------------------------------------------------------------------------------------- issue 23: file outputs
+
+ROOT = Path(__file__).resolve().parents[1]
+BUDGET = ["--budget", str(ROOT / "recipes" / "budgets" / "default.yaml")]
+LOOSE = ["--set", "defaults.esa_rel_max=100", "--set", "defaults.esa_abs_max=100"]
+
+
+def snapshot(*paths: Path) -> dict[str, str | None]:
+    """Bytes of every file under ``paths`` (links not followed at the top: a replaced link shows as a change)."""
+    out: dict[str, str | None] = {}
+    for p in paths:
+        if p.is_symlink():
+            out[str(p)] = "link -> " + os.readlink(p)
+        elif p.is_dir():
+            out.update({f"{p}/{k}": v for k, v in tree(p).items()})
+        else:
+            out[str(p)] = hashlib.sha256(p.read_bytes()).hexdigest() if p.exists() else None
+    return out
+
+
+def refused(args: list, protect: list[Path], *wants: str) -> str:
+    """Run a command that must be refused: exit 2, one line holding every ``want``, ``protect`` unchanged."""
+    before = snapshot(*protect)
+    code, out = cli(*args)
+    line = one_error_line(out)
+    assert code == 2, out
+    for want in wants:
+        assert want in line, line
+    assert snapshot(*protect) == before
+    return line.removeprefix("murso-edge: error: ")
+
+
+@pytest.fixture()
+def work(tmp_path, tiny_checkpoint, speed_src, monkeypatch):
+    """A working folder with a model, a SPEED folder and a user's docs/, as the cwd (paths in messages are short)."""
+    import shutil
+
+    monkeypatch.chdir(tmp_path)
+    shutil.copy(tiny_checkpoint, "m.pt")
+    shutil.copytree(speed_src, "DATA", symlinks=True)
+    Path("docs").mkdir()
+    Path("docs/gate.md").write_text("# how we gate\n")
+    return tmp_path
+
+
+def _short(line: str, root: Path) -> str:
+    return line.replace(f"{root}/", "").replace(str(root), ".")
+
+
+def test_release_card_md_over_the_model_refused(work, record):
+    line = refused(
+        ["release", "--checkpoint", "m.pt", "--out", "m2.pt", "--card-md", "m2.pt", "--n", "2"],
+        [Path("m.pt")],
+        "m2.pt: --card-md and --out name the same file",
+    )
+    assert not Path("m2.pt").exists() and sorted(os.listdir(".")) == ["DATA", "docs", "m.pt"]
+    record("release --out m2.pt --card-md m2.pt", 2, line, "nothing written")
+
+
+@pytest.mark.parametrize(
+    ("case", "args", "want"),
+    [
+        ("--card-md names the card beside --out", ["--out", "m2.pt", "--card-md", "m2.card.json"], "--card-md"),
+        ("--curve names the checkpoint", ["--out", "m2.pt", "--curve", "m.pt"], "--curve would replace the input"),
+        ("--curve is --card-md", ["--out", "m2.pt", "--curve", "c", "--card-md", "c"], "--card-md and --curve"),
+        ("--out through a symlink to the checkpoint", ["--out", "alias.pt"], "the same file under another name"),
+        ("--out a hard link of the checkpoint", ["--out", "hard.pt"], "a hard link to it"),
+    ],
+)
+def test_release_outputs_clash_refused(work, record, case, args, want):
+    Path("alias.pt").symlink_to("m.pt")
+    os.link("m.pt", "hard.pt")
+    line = refused(["release", "--checkpoint", "m.pt", *args, "--n", "2"], [Path("m.pt"), Path("alias.pt")], want)
+    assert not any(Path(p).exists() for p in ("m2.pt", "m2.card.json", "c"))
+    record(f"release {case}", 2, line, "checkpoint intact, nothing written")
+
+
+@pytest.mark.parametrize(
+    ("case", "args", "protect", "want"),
+    [
+        ("--json a symlink to the labels", ["--json", "DATA/lnk.json"], "DATA", "a file inside the input folder DATA"),
+        ("--json the labels through ..", ["--json", "docs/../DATA/train.json"], "DATA", "inside the input folder"),
+        ("--json and --submission one file", ["--json", "x.out", "--submission", "x.out"], "m.pt", "name the same"),
+        ("--json a hard link of the model", ["--json", "hard.pt"], "m.pt", "--json would replace the input m.pt"),
+        ("--submission the model through ..", ["--submission", "docs/../m.pt"], "m.pt", "--submission would replace"),
+        ("--json the running program", ["--json", "PROG"], "PROG", "a file inside the input folder"),
+    ],
+)
+def test_evaluate_outputs_clash_refused(work, record, case, args, protect, want):
+    import murso_edge
+
+    Path("DATA/lnk.json").symlink_to("train.json")
+    os.link("m.pt", "hard.pt")
+    prog = Path(murso_edge.__file__).parent / "metrics" / "esa.py"
+    args = [str(prog) if a == "PROG" else a for a in args]
+    keep = prog if protect == "PROG" else Path(protect)
+    line = refused(["evaluate", "--model", "m.pt", "--data", "DATA", "--split", "train", *args], [keep], want)
+    assert not Path("x.out").exists() and Path("DATA/lnk.json").is_symlink()
+    record(f"evaluate {case}", 2, _short(line, work), "inputs intact, nothing written")
+
+
+def test_calib_list_over_its_labels_refused(work, record):
+    line = refused(
+        ["calib-list", "--data", "DATA", "--n", "2", "--out", "DATA/train.json"],
+        [Path("DATA")],
+        "DATA/train.json: --out would replace a file inside the input folder DATA",
+    )
+    code, out = cli("calib-list", "--data", "DATA", "--n", "2", "--out", "DATA/cal.yaml")  # a new file there is fine
+    assert code == 0 and Path("DATA/cal.yaml").is_file(), out
+    record("calib-list --out DATA/train.json (the labels it reads)", 2, line, "labels intact")
+
+
+@pytest.mark.parametrize(
+    ("case", "args", "want"),
+    [
+        (
+            "score --json the labels",
+            ["score", "--submission", "sub.csv", "--labels", "DATA/train.json", "--json", "DATA/train.json"],
+            "--json would replace the input DATA/train.json",
+        ),
+        (
+            "score --json the submission",
+            ["score", "--submission", "sub.csv", "--labels", "DATA/train.json", "--json", "sub.csv"],
+            "--json would replace the input sub.csv",
+        ),
+        ("fit-table --json its --target YAML", ["fit-table", "--target", "t.yaml", "--json", "t.yaml"], "t.yaml"),
+        ("samples --out a YAML file", ["samples", "--out", "t.yaml", "--rows", "1", "--cols", "1"], "expected a .png"),
+        ("synth --out its --scene file", ["synth", "--out", "t.yaml", "--n", "1", "--scene", "t.yaml"], "t.yaml"),
+        ("train whose init model is its out_dir's model.pt", ["train", "--recipe", "run/r.yaml"], "run/model.pt"),
+    ],
+)
+def test_other_commands_outputs_clash_refused(work, record, case, args, want):
+    import shutil
+
+    labels = json.loads(Path("DATA/train.json").read_text())
+    Path("sub.csv").write_text(
+        "".join(",".join(map(str, [e["filename"], *e["q_vbs2tango"], *e["r_Vo2To_vbs_true"]])) + "\n" for e in labels)
+    )
+    shutil.copy(ROOT / "recipes" / "targets" / "zu3eg.yaml", "t.yaml")
+    Path("run").mkdir()
+    Path("run/model.pt").write_bytes(Path("m.pt").read_bytes())
+    Path("run/r.yaml").write_text(yaml.safe_dump({"out_dir": "run", "init": {"from_model": "run/model.pt"}}))
+    line = refused(args, [Path("sub.csv"), Path("t.yaml"), Path("DATA"), Path("run")], want)
+    record(case, 2, _short(line, work), "inputs intact")
+
+
+def test_atomic_write_refuses_noted_inputs(tmp_path, record):
+    """The write itself checks (not only the CLI options): an input noted while reading is protected too."""
+    from murso_edge.io import input_scope, note_input
+
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "train.json").write_text("labels")
+    os.link(data / "train.json", tmp_path / "hard.json")
+    (tmp_path / "link.json").symlink_to(data / "train.json")
+    with input_scope():
+        note_input(data)
+        for target in (data / "train.json", tmp_path / "link.json", data / "sub" / ".." / "train.json"):
+            with pytest.raises(UserError, match="would replace"), atomic_write(target) as f:
+                f.write("x")
+        note_input(data / "train.json")
+        with pytest.raises(UserError, match="a hard link to it"), atomic_write(tmp_path / "hard.json") as f:
+            f.write("x")
+        with atomic_write(data / "metrics.json") as f:  # a new file beside the data is allowed
+            f.write("{}")
+    assert (data / "train.json").read_text() == "labels" and (tmp_path / "link.json").is_symlink()
+    assert sorted(os.listdir(data)) == ["metrics.json", "train.json"]
+    record("a write (not an option) onto a noted input: link, .., hard link", 2, "would replace ...", "input intact")
+
+
+def test_gate_out_dir_over_a_user_folder_refused(work, tiny_int8, record):
+    line = refused(
+        ["gate", "--report", tiny_int8["out"] / "report.json", "--target", "zu3eg", "--out-dir", "docs", *BUDGET],
+        [Path("docs")],
+        "docs: folder holds files murso-edge did not write (e.g. gate.md)",
+    )
+    assert sorted(os.listdir(".")) == ["DATA", "docs", "m.pt"]
+    record("gate --out-dir docs (holds the user's gate.md)", 2, line, "docs intact")
+
+
+def test_gate_out_dir_into_a_quantize_output_refused(work, tiny_int8, record):
+    out = tiny_int8["out"]
+    line = refused(
+        ["gate", "--report", out / "report.json", "--target", "zu3eg", "--out-dir", out, *BUDGET],
+        [out],
+        "the output contains the input",
+    )
+    record("gate --out-dir the quantize output itself", 2, _short(line, out.parent), "output intact")
+
+
+def test_gate_output_nested_in_a_quantize_output_keeps_it_replaceable(tmp_path, record):
+    """The gate's default folder lies inside the quantize output: it is published as an output of its own, and the
+    next quantize run over that output still works (it used to be refused: "holds junit.xml")."""
+    out = tmp_path / "int8"
+    publish(out, "v1", kind="quantize")
+    with staged_dir(out / "gate-zu3eg", inputs=[out / "report.json"], kind="gate") as stage:
+        for name in ("gate.json", "gate.md", "junit.xml"):
+            (stage / name).write_text("{}")
+    assert (out / "gate-zu3eg" / "gate.json").is_file()
+    publish(out, "v2", kind="quantize")
+    assert tag_of(out) == "v2" and not litter(tmp_path)
+    record("gate output nested in a quantize output, then quantize again", 0, "-", "new output complete")
+
+
+def test_gate_summary_clashes_and_failures(work, tiny_int8, record, monkeypatch):
+    import shutil
+
+    shutil.copytree(tiny_int8["out"], "rep", symlinks=False)
+    monkeypatch.setenv("GITHUB_STEP_SUMMARY", "rep/report.json")
+    line = refused(
+        ["gate", "--report", "rep/report.json", "--target", "zu3eg", "--out-dir", "g", *BUDGET, *LOOSE],
+        [Path("rep")],
+        "GITHUB_STEP_SUMMARY would replace the input rep/report.json",
+    )
+    assert not Path("g").exists()
+    record("gate with GITHUB_STEP_SUMMARY naming its report", 2, line, "report intact, nothing written")
+    monkeypatch.setenv("GITHUB_STEP_SUMMARY", "g/gate.md")
+    line = refused(
+        ["gate", "--report", "rep/report.json", "--target", "zu3eg", "--out-dir", "g", *BUDGET], [], "overlap"
+    )
+    record("gate with GITHUB_STEP_SUMMARY inside its --out-dir", 2, line, "nothing written")
+    Path("ro").mkdir()
+    monkeypatch.setenv("GITHUB_STEP_SUMMARY", "ro")  # a folder: cannot be appended to
+    code, out = cli("gate", "--report", "rep/report.json", "--target", "zu3eg", "--out-dir", "g", *BUDGET, *LOOSE)
+    warn = one_error_line(out, "murso-edge: warning:")
+    assert code == 0 and "GITHUB_STEP_SUMMARY: could not append" in warn and "Traceback" not in out
+    assert json.loads(Path("g/gate.json").read_text())["passed"]
+    record("gate with a GITHUB_STEP_SUMMARY that cannot be written", code, warn, "gate outputs written; its exit code")
+
+
+@pytest.mark.parametrize(
+    ("sig", "code", "msg"), [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "SIGTERM")]
+)
+def test_gate_signals_one_line(work, tiny_int8, record, monkeypatch, sig, code, msg):
+    import murso_edge.budget.gate as gate_mod
+
+    def interrupted(*_a, **_k):
+        os.kill(os.getpid(), sig)
+        time.sleep(5)
+
+    monkeypatch.setattr(gate_mod, "evaluate_gate", interrupted)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        r = runner.invoke(
+            app,
+            ["gate", "--report", str(tiny_int8["out"] / "report.json"), "--target", "zu3eg", "--out-dir", "g", *BUDGET],
+        )
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert r.exit_code == code and msg in r.output and "Traceback" not in r.output and not Path("g").exists()
+    record(f"{sig.name} during gate", code, f"murso-edge: {msg}", "nothing written")
+
+
+# ----------------------------------------------------------------------------------------------- issue 23: nesting
+
+
+def _nested(depth: int) -> str:
+    return "[" * depth + "]" * depth
+
+
+@pytest.mark.parametrize(
+    ("case", "text"),
+    [
+        ("5000 levels of lists", "a: " + _nested(5000) + "\n"),
+        ("65 levels of mappings", "".join("  " * i + f"k{i}:\n" for i in range(65)) + "  " * 65 + "v: 1\n"),
+        ("an alias that refers to itself", "a: &x [1, *x]\n"),
+    ],
+)
+def test_nested_yaml_recipe_refused(tmp_path, record, case, text):
+    p = tmp_path / "deep.yaml"
+    p.write_text(text)
+    line = refused(["quantize", "--recipe", p], [p], f"{p}: nested deeper than 64 levels")
+    record(f"recipe YAML: {case}", 2, line.replace(str(tmp_path) + "/", ""), "-")
+
+
+def test_alias_bomb_is_checked_quickly():
+    """9 levels of 9-fold aliases (387 million leaves if expanded): the depth walk visits each node once."""
+    from murso_edge.config import check_nesting
+
+    lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
+    lines += [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]" for i in range(1, 10)]
+    data = yaml.safe_load("\n".join(lines))
+    t0 = time.perf_counter()
+    check_nesting(data, "bomb.yaml")
+    assert time.perf_counter() - t0 < 1.0
+
+
+@pytest.mark.parametrize("command", ["export", "gate"])
+def test_nested_report_refused(tmp_path, record, command):
+    rep = tmp_path / "int8" / "report.json"
+    rep.parent.mkdir()
+    rep.write_text('{"files": ' + _nested(100_000) + "}")
+    extra = ["--out", tmp_path / "b"] if command == "export" else ["--target", "zu3eg", "--out-dir", tmp_path / "g"]
+    line = refused([command, "--report", rep, *extra, *(BUDGET if command == "gate" else [])], [rep], str(rep))
+    assert not (tmp_path / "b").exists() and not (tmp_path / "g").exists()
+    record(f"{command} --report nested 100,000 levels", 2, line.replace(str(tmp_path) + "/", ""), "nothing written")
+
+
+# ----------------------------------------------------------------------------------------------- issue 23: copies
+
+
+def _copy(tool: str, src: Path, dest: Path) -> Path:
+    """Copy the output folder ``src`` into ``dest`` with ``tool`` as an operator would; returns the copy."""
+    import shutil
+
+    dest.mkdir()
+    if tool == "rsync -a" and shutil.which("rsync") is None:
+        pytest.skip("rsync is not installed")
+    cmd = {
+        "cp -r": ["cp", "-r", str(src), str(dest)],
+        "rsync -a": ["rsync", "-a", str(src), f"{dest}/"],
+        "tar": ["sh", "-c", f"tar cf - -C '{src.parent}' '{src.name}' | tar xf - -C '{dest}'"],
+    }[tool]
+    subprocess.run(cmd, check=True, capture_output=True)
+    copy = dest / src.name
+    assert copy.is_dir() and not copy.is_symlink()
+    return copy
+
+
+@pytest.mark.parametrize("tool", ["cp -r", "rsync -a", "tar"])
+def test_copy_of_a_quantize_output_is_complete(tiny_int8, tmp_path, record, tool):
+    out = tiny_int8["out"]
+    assert out.is_dir() and not out.is_symlink()
+    copy = _copy(tool, out, tmp_path / "card")
+    rep = json.loads((copy / "report.json").read_text())
+    assert rep["files"]
+    for name, f in rep["files"].items():
+        assert hashlib.sha256((copy / name).read_bytes()).hexdigest() == f["sha256"], name
+    record(f"{tool} of a quantize output", 0, "-", f"all {len(rep['files'])} files, sha256 as in report.json")
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory, tiny_int8):
+    d = tmp_path_factory.mktemp("exported")
+    code, out = cli("export", "--recipe", tiny_int8["recipe"], "--out", d / "bundle")
+    assert code == 0, out
+    return d / "bundle"
+
+
+@pytest.mark.parametrize("tool", ["cp -r", "rsync -a", "tar"])
+def test_copy_of_a_bundle_verifies(exported, tmp_path, record, tool):
+    copy = _copy(tool, exported, tmp_path / "card")
+    assert sorted(os.listdir(copy)) == sorted(os.listdir(exported))
+    p = subprocess.run([sys.executable, str(copy / "run.py"), "--verify-only"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stdout + p.stderr
+    record(f"{tool} of an export bundle, then run.py --verify-only on the copy", 0, "-", "verified")

@@ -143,11 +143,13 @@ def _within(child: Path, parent: Path) -> bool:
 
 
 def _identity(p: Path) -> tuple[int, int] | None:
-    try:
-        st = os.stat(p)
-    except OSError:
-        return None
-    return st.st_dev, st.st_ino
+    for form in (p, _forms(p)[0]):
+        try:
+            st = os.stat(form)
+        except OSError:
+            continue
+        return st.st_dev, st.st_ino
+    return None
 
 
 def _same(a: Path, b: Path) -> bool:
@@ -155,7 +157,7 @@ def _same(a: Path, b: Path) -> bool:
     if any(x == y for x, y in zip(_forms(a), _forms(b))):
         return True
     ia = _identity(a)
-    return ia is not None and os.path.isfile(a) and ia == _identity(b)
+    return ia is not None and os.path.isfile(_forms(a)[1]) and ia == _identity(b)
 
 
 def _claimed_as(path: Path) -> str | None:
@@ -179,7 +181,9 @@ def _file_clash(out: Path, inputs: Iterable[Path | str]) -> str | None:
         if _same(out, inp):
             return f"the input {inp} (a hard link to it)"
         inside = any(_within(o, i) for o, i in zip(_forms(out), _forms(inp)))
-        if inside and os.path.lexists(out) and os.path.isdir(inp):
+        # 'data/new/../train.json' does not exist yet as written, but the write would create 'new' and land on it
+        exists = os.path.lexists(out) or os.path.lexists(_forms(out)[0])
+        if inside and exists and os.path.isdir(inp):
             return f"a file inside the input folder {inp}"
     return None
 
@@ -214,14 +218,15 @@ def check_not_input(out: Path | str, inputs: Iterable[Path | str] = (), folder: 
             raise UserError(f"{out}: the output {how} the input {inp}; refusing to write there (choose another path)")
 
 
-def claim_output(path: Path | str, option: str | None = None, folder: bool = False) -> Path:
+def claim_output(path: Path | str, option: str | None = None, folder: bool = False, append: bool = False) -> Path:
     """Declare an output of this command before any work (the CLI does it for every output option).
 
     Refuses a file output that would replace an input (:func:`check_not_input`), a folder where a file goes, a
     file in a parent's place, two outputs of one command on one path (``release --out m.pt --card-md m.pt``) and
     a file output inside a folder output of the same command. ``option`` names the output in messages
     (``--card-md``); None re-claims a path already claimed (a writer checking the path its caller declared).
-    Returns the path.
+    ``append``: a file the command appends to (a CI job summary): only the clashes are checked; whether it can be
+    written is the caller's concern. Returns the path.
     """
     path = Path(path)
     scope = _SCOPE.get()
@@ -242,8 +247,8 @@ def claim_output(path: Path | str, option: str | None = None, folder: bool = Fal
             raise UserError(f"{path}: {option} and {other_option} ({other}) overlap; give each output its own path")
     if scope is not None and not any(o == option and _same(path, p) for p, o, _f in claims):
         claims.append((path, option, folder))
-    if folder:
-        check_not_input(path)
+    if folder or append:
+        check_not_input(path, folder=folder)
         return path
     return guard_output_file(path)
 

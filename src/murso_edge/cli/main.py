@@ -226,9 +226,13 @@ def train(
     from murso_edge.train.recipe import TrainRecipe
 
     cfg = load_config(TrainRecipe, recipe, set_)
-    from murso_edge.io import updates_in_place
+    from murso_edge.io import claim_output, note_input, updates_in_place
 
-    updates_in_place(Path(cfg.out_dir) / "last.pt")  # the resumable state is read and replaced by design
+    note_input(cfg.init.from_model if cfg.init else None, cfg.data.root)
+    run_dir = Path(cfg.out_dir)
+    updates_in_place(run_dir / "last.pt")  # the resumable state is read and replaced by design
+    for name in ("model.pt", "last.pt", "log.csv", "log.json"):  # refused before training, not after it
+        claim_output(run_dir / name, f"out_dir's {name}")
     path = run_train(cfg, resume=resume, max_images=max_images, resume_from=resume_from)
     console.print(f"checkpoint: {path}")
 
@@ -379,7 +383,7 @@ def gate(
 
     summary_file = os.environ.get("GITHUB_STEP_SUMMARY")
     if summary_file:  # appended to, not replaced; still never one of the gate's inputs or outputs
-        claim_output(summary_file, "GITHUB_STEP_SUMMARY")
+        claim_output(summary_file, "GITHUB_STEP_SUMMARY", append=True)
     try:
         prof = load_target(target)
         bud = load_budget(budget, set_)
