@@ -1,10 +1,10 @@
-"""SIGKILL a real ``murso-edge quantize`` at random times and check what is left (issue 13).
+"""SIGKILL a real ``murso-edge quantize`` and ``murso-edge export`` at random times and check what is left.
 
 A tiny untrained model (64x40, 4 bins) keeps one run at a few seconds. After every kill the output must be a
-complete, hash-consistent version (the previous one or the new one), never missing or partial; after the next
-clean run nothing but the lock, one version and its listing may remain beside it.
+complete, hash-consistent real folder (the previous one or the new one), never missing, partial or a link; after
+the next clean run nothing but the lock and the output's listing may remain in its state folder (issues 13, 23).
 
-    python benchmarks/sigkill_quantize.py [--runs 20] [--seed 7] [--work /tmp/murso-sigkill]
+    python benchmarks/sigkill_quantize.py [--runs 20] [--seed 7] [--work DIR] [--commands quantize,export]
 """
 
 from __future__ import annotations
@@ -54,35 +54,37 @@ def setup(work: Path) -> Path:
 
 
 def state(out: Path) -> str:
-    """'missing', 'partial' or the int8 artifact's sha256 prefix of a complete, hash-consistent output."""
+    """'missing', 'link', 'partial' or a digest prefix of a complete, hash-consistent output folder.
+
+    A quantize output is checked against its report.json, a bundle against its manifest.json (every listed file
+    present with its sha256, and nothing else).
+    """
     if not out.exists():
         return "missing"
-    rep = out / "report.json"
-    if not rep.is_file():
+    if out.is_symlink():
+        return "link"
+    index = out / "report.json" if (out / "report.json").is_file() else out / "manifest.json"
+    if not index.is_file():
         return "partial"
-    r = json.loads(rep.read_text())
-    for name, f in r["files"].items():
+    doc = json.loads(index.read_text())
+    for name, f in doc["files"].items():
         p = out / name
         if not p.is_file() or hashlib.sha256(p.read_bytes()).hexdigest() != f["sha256"]:
             return "partial"
-    return r["candidates"][r["final"]]["sha256"][:12]
+    if index.name == "manifest.json" and sorted(p.name for p in out.iterdir()) != sorted([*doc["files"], index.name]):
+        return "partial"
+    return hashlib.sha256(index.read_bytes()).hexdigest()[:12]
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--work", type=Path, default=Path("/tmp/murso-sigkill"))
-    a = ap.parse_args()
-    rec, out = setup(a.work), a.work / "out"
-    cmd = [*MURSO, "quantize", "--recipe", str(rec)]
+def kill_loop(cmd: list[str], out: Path, runs: int, rng: random.Random) -> int:
+    """Run ``cmd`` to completion twice (timing the second), then SIGKILL it ``runs`` times; returns the broken count."""
     subprocess.run(cmd, capture_output=True, check=True)
     t0 = time.time()
     subprocess.run(cmd, capture_output=True, check=True)
     dur = time.time() - t0
-    print(f"one run: {dur:.1f} s")
-    rng, broken = random.Random(a.seed), 0
-    for i in range(a.runs):
+    print(f"{cmd[3]}: one run {dur:.1f} s")
+    broken = 0
+    for i in range(runs):
         before = state(out)
         p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         t = rng.uniform(0.5, 1.05 * dur)
@@ -90,15 +92,42 @@ def main() -> None:
         p.send_signal(signal.SIGKILL)
         p.wait()
         after = state(out)
-        broken += after in ("missing", "partial")
-        print(f"kill {i + 1}: at {t:.1f} s: before {before}, after {after}")
+        broken += after in ("missing", "link", "partial")
+        print(f"  kill {i + 1}: at {t:.1f} s: before {before}, after {after}")
     r = subprocess.run(cmd, capture_output=True)
-    beside = sorted(p.name for p in a.work.iterdir() if p.name not in ("out", "recipe.yaml", "tiny.pt", "cal.yaml"))
-    inner = sorted(p.name for p in (a.work / ".out.murso-edge").iterdir())
-    print(
-        f"{a.runs} kills, {broken} left a missing or partial output; next clean run exit {r.returncode}; "
-        f"beside the output: {beside}; its state folder: {inner}"
+    inner = sorted(
+        "out-*.json" if p.name.startswith("out-") else p.name
+        for p in (out.parent / f".{out.name}.murso-edge").iterdir()
     )
+    print(
+        f"{cmd[3]}: {runs} kills, {broken} left a missing, partial or link output; next clean run exit {r.returncode}, "
+        f"output {state(out)} (a real folder: {out.is_dir() and not out.is_symlink()}); its state folder: {inner}"
+    )
+    return broken
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/murso-sigkill"))
+    ap.add_argument("--commands", default="quantize,export")
+    a = ap.parse_args()
+    rec, out = setup(a.work), a.work / "out"
+    rng, broken, kills = random.Random(a.seed), 0, 0
+    for command in a.commands.split(","):
+        if command == "quantize":
+            cmd, target = [*MURSO, "quantize", "--recipe", str(rec)], out
+        elif command == "export":
+            if state(out) in ("missing", "partial", "link"):
+                subprocess.run([*MURSO, "quantize", "--recipe", str(rec)], capture_output=True, check=True)
+            cmd, target = [*MURSO, "export", "--recipe", str(rec), "--out", str(a.work / "bundle")], a.work / "bundle"
+        else:
+            raise SystemExit(f"unknown command {command!r}: expected quantize or export")
+        broken += kill_loop(cmd, target, a.runs, rng)
+        kills += a.runs
+    beside = sorted(p.name for p in a.work.iterdir() if p.name not in ("recipe.yaml", "tiny.pt", "cal.yaml"))
+    print(f"total: {kills} kills, {broken} left a missing, partial or link output; in the work folder: {beside}")
 
 
 if __name__ == "__main__":

@@ -390,7 +390,11 @@ def test_atomic_write_names_path_on_disk_full(tmp_path, record):
 WRITER = r"""
 import sys, time, types
 pkg = types.ModuleType("murso_edge"); pkg.__path__ = [sys.argv[1] + "/murso_edge"]; sys.modules["murso_edge"] = pkg
+import os
+import murso_edge.io as mio
 from murso_edge.io import staged_dir
+if os.environ.get("MURSO_NO_EXCHANGE"):  # the journalled fallback of file systems without RENAME_EXCHANGE
+    mio._renameat2_exchange = lambda a, b: False
 out, start = sys.argv[2], int(sys.argv[3])
 print("ready", flush=True)
 for v in range(start, start + 10**6):
@@ -410,15 +414,18 @@ def _complete_version(out: Path) -> int:
     return v
 
 
-def test_sigkill_at_random_times_leaves_old_or_new(tmp_path, record):
+@pytest.mark.parametrize("exchange", [True, False])
+def test_sigkill_at_random_times_leaves_old_or_new(tmp_path, record, exchange):
     out = tmp_path / "out"
     rng = random.Random(13)
-    last, kills = -1, 0
+    last, kills, between = -1, 0, 0
+    env = {**os.environ, "MURSO_NO_EXCHANGE": "" if exchange else "1"}
     for it in range(24):
         p = subprocess.Popen(
             [sys.executable, "-c", WRITER, str(SRC), str(out), str((it + 1) * 10**6)],
             stdout=subprocess.PIPE,
             text=True,
+            env=env,
         )
         assert p.stdout.readline().strip() == "ready"
         if it == 0:
@@ -428,6 +435,13 @@ def test_sigkill_at_random_times_leaves_old_or_new(tmp_path, record):
         p.send_signal(signal.SIGKILL)
         p.wait()
         kills += 1
+        assert out.is_dir() or not exchange  # with the exchange there is no instant without an output
+        if not out.exists():  # killed between the fallback's two renames: the next run completes the publish first
+            assert (state_dir(out) / "publishing.json").is_file()
+            between += 1
+            with pytest.raises(RuntimeError), staged_dir(out):
+                raise RuntimeError("the next run fails, after recovery")
+        assert not out.is_symlink()
         v = _complete_version(out)  # raises unless out is one complete version
         assert v >= last
         last = v
@@ -437,7 +451,8 @@ def test_sigkill_at_random_times_leaves_old_or_new(tmp_path, record):
         (stage / "done.txt").write_text("7")
     assert _complete_version(out) == 7 and not litter(tmp_path)
     assert sorted(os.listdir(tmp_path)) == sorted(["out", state_dir(out).name])
-    record(f"SIGKILL at random times during publishing ({kills} kills)", -9, "-", f"{kills}/{kills} old or new")
+    how = "RENAME_EXCHANGE" if exchange else f"journalled fallback, {between} kills between its renames"
+    record(f"SIGKILL at random times during publishing ({kills} kills, {how})", -9, "-", f"{kills}/{kills} old or new")
 
 
 # ----------------------------------------------------------------------------------------------- CLI error path
