@@ -206,6 +206,7 @@ def probes(d: Path) -> list[Row]:
                 [out, model],
             )
         )
+    rows += issue23_probes(d, model, rec, out)
     rows.append(
         probe(
             "evaluate --submission names the model",
@@ -255,6 +256,98 @@ def probes(d: Path) -> list[Row]:
             "config.py",
             ["synth", "--out", d / "syn", "--n", "1", "--size", "64x40", "--scene", binary],
             [binary],
+        )
+    )
+    return rows
+
+
+def issue23_probes(d: Path, model: Path, rec: Path, out: Path) -> list[Row]:
+    """Issue 23 on the real quantize output: file outputs over inputs, the gate's folder, nesting, copies."""
+    import shutil
+    import subprocess
+
+    rows: list[Row] = []
+    budget = ["--budget", ROOT / "recipes" / "budgets" / "default.yaml"]
+    docs = d / "docs"
+    docs.mkdir()
+    (docs / "gate.md").write_text("# how we gate\n")
+    if (out / "report.json").is_file():
+        report = out / "report.json"
+        gate = ["gate", "--report", report, "--target", "zu3eg", *budget]
+        rows.append(probe("gate --out-dir docs (a user's folder)", "cli/main.py", [*gate, "--out-dir", docs], [docs]))
+        rows.append(probe("gate --out-dir the quantize output", "cli/main.py", [*gate, "--out-dir", out], [out]))
+        code, text, _ = _invoke([*gate, "--set", "defaults.esa_rel_max=100", "--set", "defaults.esa_abs_max=100"])
+        code2, text2, _ = _invoke(["quantize", "--recipe", rec])
+        ok = code in (0, 1) and code2 == 0 and (out / "report.json").is_file()
+        rows.append(
+            Row(
+                "probe",
+                "gate into the default folder inside the output, then quantize again",
+                code2,
+                "-" if ok else (text + text2).strip()[-140:],
+                "new output complete" if ok else "BROKEN",
+                "ok" if ok else "pending: io.py",
+            )
+        )
+        for tool, cmd in (
+            ("cp -r", ["cp", "-r", str(out), str(d / "copy-cp")]),
+            ("rsync -a", ["rsync", "-a", str(out), str(d / "copy-rs")]),
+            (
+                "tar",
+                [
+                    "sh",
+                    "-c",
+                    f"mkdir -p '{d}/copy-tar' && tar cf - -C '{out.parent}' '{out.name}' | tar xf - -C '{d}/copy-tar'",
+                ],
+            ),
+        ):
+            if shutil.which(cmd[0]) is None:
+                rows.append(Row("probe", f"{tool} of the quantize output", "-", f"{cmd[0]} not installed", "-", "ok"))
+                continue
+            subprocess.run(cmd, capture_output=True)
+            copy = {"cp -r": d / "copy-cp", "rsync -a": d / "copy-rs" / out.name, "tar": d / "copy-tar" / out.name}[
+                tool
+            ]
+            rep = json.loads((copy / "report.json").read_text()) if (copy / "report.json").is_file() else {"files": {}}
+            good = (
+                bool(rep["files"])
+                and not copy.is_symlink()
+                and all(
+                    (copy / n).is_file() and hashlib.sha256((copy / n).read_bytes()).hexdigest() == f["sha256"]
+                    for n, f in rep["files"].items()
+                )
+            )
+            rows.append(
+                Row(
+                    "probe",
+                    f"{tool} of the quantize output",
+                    0,
+                    "-",
+                    f"{len(rep['files'])} files, sha256 as in report.json" if good else "BROKEN COPY",
+                    "ok" if good else "pending: io.py",
+                )
+            )
+    two = d / "m2.pt"
+    rows.append(
+        probe(
+            "release --out m2.pt --card-md m2.pt",
+            "cli/main.py",
+            ["release", "--checkpoint", model, "--out", two, "--card-md", two, "--n", "2"],
+            [model],
+        )
+    )
+    deep = d / "deep.yaml"
+    deep.write_text("stages: " + "[" * 5000 + "]" * 5000 + "\n")
+    rows.append(probe("quantize --recipe nested 5000 levels", "config.py", ["quantize", "--recipe", deep], [deep]))
+    nested = d / "nested" / "report.json"
+    nested.parent.mkdir()
+    nested.write_text('{"files": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    rows.append(
+        probe(
+            "export --report nested 100,000 levels",
+            "export/bundle.py",
+            ["export", "--report", nested, "--out", d / "b-nested"],
+            [nested],
         )
     )
     return rows

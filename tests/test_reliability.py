@@ -1243,7 +1243,8 @@ def test_evaluate_outputs_clash_refused(work, record, case, args, protect, want)
     keep = prog if protect == "PROG" else Path(protect)
     line = refused(["evaluate", "--model", "m.pt", "--data", "DATA", "--split", "train", *args], [keep], want)
     assert not Path("x.out").exists() and Path("DATA/lnk.json").is_symlink()
-    record(f"evaluate {case}", 2, _short(line, work), "inputs intact, nothing written")
+    line = _short(line, work).replace(str(prog.parents[1]), "<murso_edge>")
+    record(f"evaluate {case}", 2, line, "inputs intact, nothing written")
 
 
 def test_calib_list_over_its_labels_refused(work, record):
@@ -1395,7 +1396,9 @@ def test_gate_signals_one_line(work, tiny_int8, record, monkeypatch, sig, code, 
     finally:
         signal.signal(signal.SIGINT, previous)
     assert r.exit_code == code and msg in r.output and "Traceback" not in r.output and not Path("g").exists()
-    record(f"{sig.name} during gate", code, f"murso-edge: {msg}", "nothing written")
+    line = "murso-edge: interrupted" + (" (SIGTERM)" if code == 143 else "")
+    assert line in r.output
+    record(f"{sig.name} during gate", code, line, "nothing written")
 
 
 # ----------------------------------------------------------------------------------------------- issue 23: nesting
