@@ -1494,3 +1494,20 @@ def test_copy_of_a_bundle_verifies(exported, tmp_path, record, tool):
     p = subprocess.run([sys.executable, str(copy / "run.py"), "--verify-only"], capture_output=True, text=True)
     assert p.returncode == 0, p.stdout + p.stderr
     record(f"{tool} of an export bundle, then run.py --verify-only on the copy", 0, "-", "verified")
+
+
+def test_gate_fails_closed_on_a_bug(work, tiny_int8, record, monkeypatch):
+    """Other commands keep a bug's traceback (exit 1); the gate's exit 1 means "exceeded", so a bug is exit 2."""
+    import murso_edge.budget.gate as gate_mod
+
+    def broken(*_a, **_k):
+        raise ZeroDivisionError("a bug in a check")
+
+    monkeypatch.setattr(gate_mod, "evaluate_gate", broken)
+    line = refused(
+        ["gate", "--report", tiny_int8["out"] / "report.json", "--target", "zu3eg", "--out-dir", "g", *BUDGET],
+        [tiny_int8["out"]],
+        "gate could not evaluate: ZeroDivisionError: a bug in a check",
+    )
+    assert not Path("g").exists()
+    record("gate hits a bug (an unexpected exception)", 2, line, "nothing written")

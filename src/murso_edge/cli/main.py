@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import typer
@@ -384,23 +386,16 @@ def gate(
     summary_file = os.environ.get("GITHUB_STEP_SUMMARY")
     if summary_file:  # appended to, not replaced; still never one of the gate's inputs or outputs
         claim_output(summary_file, "GITHUB_STEP_SUMMARY", append=True)
-    try:
+    with _fail_closed("gate could not evaluate: ", prefix_user_errors=True):
         prof = load_target(target)
         bud = load_budget(budget, set_)
         g = evaluate_gate(report, prof, bud, candidate, verify)
-    except (UserError, OSError):
-        raise  # one line, exit 2, from user_errors (an OS error on a user's path names the path)
-    except Exception as exc:  # noqa: BLE001 - fail closed: never pass, nor read as "exceeded", because the gate broke
-        raise UserError(f"gate could not evaluate: {type(exc).__name__}: {exc}") from None
-    default_out = (
-        report.parent / f"gate-{prof.name}"
-        if candidate is None
-        else report.parent / f"gate-{prof.name}-{g['candidate']}"
+    out = out_dir or report.parent / (
+        f"gate-{prof.name}" if candidate is None else f"gate-{prof.name}-{g['candidate']}"
     )
-    out = out_dir or default_out
     # a folder of its own, published like every output folder: never over a folder of other files (docs/), never
     # into another output (a quantize output's own files), never half written
-    with staged_dir(out, inputs=[report], kind="gate") as stage:
+    with _fail_closed("gate could not write its outputs: "), staged_dir(out, inputs=[report], kind="gate") as stage:
         written = write_gate_outputs(g, stage)
     paths = {name: out / name for name in written}
     t = Table(
@@ -424,6 +419,30 @@ def gate(
     if summary_file:
         _append_summary(summary_file, gate_markdown(g))
     raise typer.Exit(0 if g["passed"] else 1)
+
+
+@contextlib.contextmanager
+def _fail_closed(prefix: str, prefix_user_errors: bool = False) -> Iterator[None]:
+    """The gate fails closed: any failure is one line and exit 2 (never 1, "exceeded", and never a pass).
+
+    User errors and OS errors on user paths go to ``user_errors`` as for every command; anything else (a bug in an
+    analysis, an OS error of another kind) becomes a ``UserError`` too, where other commands keep the traceback.
+    Interrupts pass through (130 / 143).
+    """
+    from murso_edge.cli.common import is_user_os_error, os_error_message
+
+    try:
+        yield
+    except UserError as exc:
+        if prefix_user_errors:
+            raise UserError(f"{prefix}{exc}") from None
+        raise
+    except OSError as exc:
+        if is_user_os_error(exc):
+            raise
+        raise UserError(f"{prefix}{os_error_message(exc)}") from None
+    except Exception as exc:  # noqa: BLE001 - fail closed
+        raise UserError(f"{prefix}{type(exc).__name__}: {exc}") from None
 
 
 def _append_summary(path: str, text: str) -> None:
