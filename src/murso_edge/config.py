@@ -1,14 +1,13 @@
 """Loading YAML recipes into typed (pydantic) configs, with one-line errors naming the file and the field.
 
 A recipe is user input: an unknown key, a wrong type or a missing file must say which file, which field path and
-what was expected, so that a CI log line is enough to fix it. The shared readers (:func:`read_yaml`,
-:func:`read_json`) also bound how deeply a document may nest (:data:`MAX_NESTING`): a hostile ``[[[[...]]]]`` would
+what was expected, so that a CI log line is enough to fix it. The shared YAML reader (:func:`read_yaml`)
+also bounds how deeply a document may nest (:data:`MAX_NESTING`, :func:`check_nesting`): a hostile ``[[[[...]]]]`` would
 otherwise end in a ``RecursionError`` traceback in the parser or in whatever walks the result next.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -39,26 +38,6 @@ def check_nesting(data: Any, source: Path | str, limit: int = MAX_NESTING) -> No
             continue
         deepest[id(node)] = depth
         stack.extend((child, depth + 1) for child in (node.values() if isinstance(node, dict) else node))
-
-
-def read_json(path: Path | str, what: str = "JSON file") -> Any:
-    """A JSON document a user hands us (a report, labels): noted as an input, one line for every way it is bad."""
-    from murso_edge.io import note_input
-
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"{p}: {what} not found")
-    note_input(p)
-    try:
-        data = json.loads(p.read_bytes().decode("utf-8-sig"))
-    except UnicodeDecodeError:
-        raise UserError(f"{p}: not a text (UTF-8) {what}") from None
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{p}: not a valid {what} (JSON error at line {exc.lineno})") from None
-    except RecursionError:
-        raise UserError(f"{p}: nested deeper than {MAX_NESTING} levels; refusing to read it") from None
-    check_nesting(data, p)
-    return data
 
 
 def _format_validation(path: Path | str, err: ValidationError) -> str:

@@ -26,9 +26,10 @@
 
 Inputs and outputs of one command: inside :func:`input_scope` (the CLI opens one per command), every path the command
 reads is noted (:func:`note_input`: the CLI notes the input options, the readers note what they open) and every
-output option is claimed (:func:`claim_output`). ``atomic_write`` and ``staged_dir`` refuse a path that is a noted
-input under any name (a symbolic link, ``..``, a hard link), an existing file inside a noted input folder, or another
-output of the same command; so no option can forget the check. (The board runtime, ``runtime/board.py``, carries its
+output option is claimed (:func:`claim_output`) before the command works. A claim is refused where it names another
+output of the same command, or an input under any name (a symbolic link, ``..``, a hard link) or an existing file
+inside a noted input folder; ``atomic_write`` and ``staged_dir`` repeat the input check at every write, so no option
+and no input noted later can be forgotten. (The board runtime, ``runtime/board.py``, carries its
 own copy of the file helper because it must not import the toolkit.)
 """
 
