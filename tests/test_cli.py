@@ -141,3 +141,15 @@ def test_evaluate_seed_scores_other_images_and_is_refused_off_synthetic(tiny_che
     assert own["esa"] == plain["esa"]  # seed 3 is the test split's own seed
     r = _run("evaluate", "--model", str(tiny_checkpoint), "--data", str(tmp_path), "--seed", "11")
     assert r.exit_code == 2 and "--seed 11" in r.output
+
+
+def test_every_command_goes_through_the_one_error_path():
+    """Each sub-command is wrapped by cli.common.user_errors (functools.wraps leaves ``__wrapped__``), so a user
+    error, an OS error on a user's path and SIGINT/SIGTERM end the same way in every command (issue 23: the gate
+    was not)."""
+    from murso_edge.cli.main import app
+
+    names = {c.name or c.callback.__name__: c.callback for c in app.registered_commands}
+    assert {"gate", "evaluate", "quantize", "export", "release", "calib-list", "score", "train"} <= set(names)
+    unwrapped = sorted(n for n, cb in names.items() if not hasattr(cb, "__wrapped__"))
+    assert unwrapped == []
