@@ -246,6 +246,22 @@ def test_link_style_output_migrated_to_a_folder(tmp_path, record, monkeypatch, e
     record(f"link-style output of murso-edge <= issue 23 ({how})", 0, "-", "now a real folder, no litter")
 
 
+def test_output_broken_by_an_old_gate_is_replaced(tmp_path, record):
+    """A gate before issue 23 wrote gate.json, gate.md and junit.xml into the quantize output it was pointed at; the
+    next quantize refused that output for ever ("holds junit.xml"). Those three files are murso-edge's own."""
+    out = tmp_path / "int8"
+    version = link_style_output(out, "v1")
+    (version / "gate.json").write_text(json.dumps({"passed": True, "checks": []}))
+    (version / "gate.md").write_text("| check |")
+    (version / "junit.xml").write_text("<testsuite/>")
+    publish(out, "v2")
+    assert tag_of(out) == "v2" and sorted(os.listdir(out)) == ["model_int8.onnx", "report.json"]
+    (out / "junit.xml").write_text("<testsuite/>")  # without gate.json it is a user's file
+    with pytest.raises(UserError, match="holds junit.xml"):
+        publish(out, "v3")
+    record("output holding an old gate's gate.json/gate.md/junit.xml", 0, "-", "replaced (a lone junit.xml: refused)")
+
+
 def test_user_file_in_link_style_output_refused(tmp_path, record):
     out = tmp_path / "int8"
     version = link_style_output(out, "linked")

@@ -511,6 +511,10 @@ def _foreign_entry(folder: Path, known: set[str] | None) -> str | None:
             if entry.name not in allowed and not _is_own_entry(entry):
                 return entry.name
         return None
+    # a gate of murso-edge before issue 23 could write its three files into an output (--out-dir out/int8), after
+    # which that output could never be replaced: those are murso-edge's own files too
+    gate = _read_json(folder / "gate.json") if (folder / "gate.json").is_file() else None
+    stray_gate = {"gate.json", "gate.md", "junit.xml"} if isinstance(gate, dict) and "checks" in gate else set()
     for dirpath, dirnames, filenames in os.walk(folder):
         rel = Path(dirpath).relative_to(folder)
         for d in list(dirnames):
@@ -521,7 +525,7 @@ def _foreign_entry(folder: Path, known: set[str] | None) -> str | None:
                 dirnames.remove(d)  # a nested output of murso-edge: its own rules apply when it is replaced
         for f in filenames:
             key = (rel / f).as_posix()
-            if key not in known and not _is_own_entry(Path(dirpath) / f):
+            if key not in known and key not in stray_gate and not _is_own_entry(Path(dirpath) / f):
                 return key
     return None
 
