@@ -75,17 +75,39 @@ def tree(folder: Path) -> dict[str, str]:
 
 
 def litter(folder: Path) -> list[str]:
-    """Staging folders, old versions, temp files and migration journals anywhere under ``folder``."""
+    """Staging folders, previous outputs, temp files, journals and stale listings anywhere under ``folder``."""
     found = []
     for p in Path(folder).rglob("*"):
         n = p.name
-        if n.endswith(".murso-tmp") or n.startswith(("stage-", "link-", "legacy-")) or n == "migrating.json":
+        if n.endswith(".murso-tmp") or n.startswith(("stage-", "link-", "legacy-", "old-", "v-")):
+            found.append(str(p))
+        if n in ("migrating.json", "publishing.json"):
             found.append(str(p))
         if n.endswith(".murso-edge") and p.is_dir():
-            versions = [q for q in p.iterdir() if q.is_dir()]
-            if len(versions) > 1:
-                found.append(f"{p}: {len(versions)} versions")
+            listings = [q for q in p.iterdir() if q.name.startswith("out-")]
+            if len(listings) > 1:
+                found.append(f"{p}: {len(listings)} listings")
     return found
+
+
+def state_entries(out: Path) -> list[str]:
+    """What the state folder of a published output holds: the lock and the one listing of the folder at ``out``."""
+    return sorted("out-*.json" if n.startswith("out-") else n for n in os.listdir(state_dir(out)))
+
+
+def link_style_output(out: Path, tag: str) -> Path:
+    """An output as murso-edge published it before issue 23: a symlink to ``.NAME.murso-edge/v-<ns>-<pid>/``."""
+    from murso_edge.io import OUTPUT_FORMAT
+
+    st = state_dir(out)
+    version = st / "v-1-99999999"
+    version.mkdir(parents=True)
+    fake_quantize(version, tag)
+    listing = {"format": OUTPUT_FORMAT, "kind": "quantize", "files": sorted(os.listdir(version))}
+    (st / f"{version.name}.json").write_text(json.dumps(listing))
+    (st / "lock").write_text("")
+    out.symlink_to(f"{st.name}/{version.name}")
+    return version
 
 
 def fake_quantize(stage: Path, tag: str) -> None:
@@ -164,11 +186,10 @@ def test_own_output_replaced_without_litter(tmp_path, record):
     publish(out, "v1")
     publish(out, "v2")
     assert tag_of(out) == "v2" and not litter(tmp_path)
-    st = state_dir(out)
-    assert sorted(os.listdir(tmp_path)) == sorted([out.name, st.name])
-    version = current_version(out)
-    assert version is not None and sorted(os.listdir(st)) == sorted(["lock", version.name, f"{version.name}.json"])
-    record("re-run over its own output", 0, "-", "new output complete, no litter")
+    assert out.is_dir() and not out.is_symlink() and current_version(out) == out
+    assert sorted(os.listdir(tmp_path)) == sorted([out.name, state_dir(out).name])
+    assert state_entries(out) == ["lock", "out-*.json"]
+    record("re-run over its own output", 0, "-", "new output complete (a real folder), no litter")
 
 
 def test_user_file_inside_own_output_refused(tmp_path, record):
@@ -203,8 +224,53 @@ def test_legacy_plain_output_migrated(tmp_path, record, monkeypatch, exchange):
     (out / "gate-zu3eg").mkdir()
     (out / "gate-zu3eg" / "gate.json").write_text("{}")
     publish(out, "new")
-    assert out.is_symlink() and tag_of(out) == "new" and not litter(tmp_path)
-    record(f"legacy plain output folder ({'exchange' if exchange else 'journal'})", 0, "-", "migrated, no litter")
+    assert out.is_dir() and not out.is_symlink() and tag_of(out) == "new" and not litter(tmp_path)
+    assert state_entries(out) == ["lock", "out-*.json"]
+    record(f"legacy plain output folder ({'exchange' if exchange else 'journal'})", 0, "-", "replaced, no litter")
+
+
+@pytest.mark.parametrize("exchange", [True, False])
+def test_link_style_output_migrated_to_a_folder(tmp_path, record, monkeypatch, exchange):
+    """An output published as a symlink (murso-edge before issue 23) becomes a real folder on the next run."""
+    import murso_edge.io as mio
+
+    if not exchange:
+        monkeypatch.setattr(mio, "_renameat2_exchange", lambda a, b: False)
+    out = tmp_path / "int8"
+    link_style_output(out, "linked")
+    assert out.is_symlink() and tag_of(out) == "linked"
+    publish(out, "new")
+    assert out.is_dir() and not out.is_symlink() and tag_of(out) == "new" and not litter(tmp_path)
+    assert state_entries(out) == ["lock", "out-*.json"]
+    assert sorted(os.listdir(tmp_path)) == sorted([out.name, state_dir(out).name])
+    how = "exchange" if exchange else "journal"
+    record(f"link-style output of murso-edge <= issue 23 ({how})", 0, "-", "now a real folder, no litter")
+
+
+def test_output_broken_by_an_old_gate_is_replaced(tmp_path, record):
+    """A gate before issue 23 wrote gate.json, gate.md and junit.xml into the quantize output it was pointed at; the
+    next quantize refused that output for ever ("holds junit.xml"). Those three files are murso-edge's own."""
+    out = tmp_path / "int8"
+    version = link_style_output(out, "v1")
+    (version / "gate.json").write_text(json.dumps({"passed": True, "checks": []}))
+    (version / "gate.md").write_text("| check |")
+    (version / "junit.xml").write_text("<testsuite/>")
+    publish(out, "v2")
+    assert tag_of(out) == "v2" and sorted(os.listdir(out)) == ["model_int8.onnx", "report.json"]
+    (out / "junit.xml").write_text("<testsuite/>")  # without gate.json it is a user's file
+    with pytest.raises(UserError, match="holds junit.xml"):
+        publish(out, "v3")
+    record("output holding an old gate's gate.json/gate.md/junit.xml", 0, "-", "replaced (a lone junit.xml: refused)")
+
+
+def test_user_file_in_link_style_output_refused(tmp_path, record):
+    out = tmp_path / "int8"
+    version = link_style_output(out, "linked")
+    (version / "notes.txt").write_text("mine")
+    with pytest.raises(UserError, match="holds notes.txt, which murso-edge did not write"):
+        publish(out, "new")
+    assert out.is_symlink() and tag_of(out) == "linked" and (out / "notes.txt").read_text() == "mine"
+    record("user file added to a link-style output", 2, "holds notes.txt, which murso-edge did not write", "intact")
 
 
 def test_legacy_output_with_user_file_refused(tmp_path, record):
@@ -219,16 +285,41 @@ def test_legacy_output_with_user_file_refused(tmp_path, record):
 
 
 def test_interrupted_migration_journal_completed(tmp_path, record):
-    """A kill between the two renames of the journalled migration: the next run puts the link back first."""
+    """The link-style implementation killed between its two renames: the next run moves the version into place."""
     out = tmp_path / "int8"
-    publish(out, "v1")
-    version = current_version(out)
-    out.unlink()  # the state a SIGKILL between 'move old away' and 'link new' leaves
+    version = link_style_output(out, "v1")
+    out.unlink()  # the state a SIGKILL between 'move old away' and 'link new' left
     (state_dir(out) / "migrating.json").write_text(json.dumps({"version": version.name}))
     with pytest.raises(RuntimeError), staged_dir(out):
         raise RuntimeError("fails after recovery")
-    assert tag_of(out) == "v1" and not litter(tmp_path)
-    record("kill during journalled migration, next run fails", 1, "(writer's own error)", "previous output restored")
+    assert tag_of(out) == "v1" and out.is_dir() and not out.is_symlink() and not litter(tmp_path)
+    record("kill during a link-style migration, next run fails", 1, "(writer's own error)", "output restored")
+
+
+@pytest.mark.parametrize("renamed", [0, 1])
+def test_kill_between_fallback_renames_completed(tmp_path, record, renamed):
+    """Without RENAME_EXCHANGE a publish is two renames under a journal: a SIGKILL before the first leaves the old
+    output (the stage is swept), one between them leaves no ``out``, and the next run puts the new one in place
+    before anything else, even if that run then fails."""
+    import murso_edge.io as mio
+
+    out = tmp_path / "int8"
+    publish(out, "v1")
+    st = state_dir(out)
+    stage = st / "stage-99999999-0000000a"
+    stage.mkdir()
+    fake_quantize(stage, "v2")
+    mio._write_meta(st, stage, {"format": mio.OUTPUT_FORMAT, "kind": "quantize", "files": sorted(os.listdir(stage))})
+    old = st / "old-99999999-0000000b"
+    (st / "publishing.json").write_text(json.dumps({"new": stage.name, "old": old.name}))
+    if renamed:
+        os.rename(out, old)  # the state a SIGKILL between the two renames leaves
+    with pytest.raises(RuntimeError), staged_dir(out):
+        raise RuntimeError("fails after recovery")
+    assert tag_of(out) == ("v2" if renamed else "v1") and not litter(tmp_path)
+    assert state_entries(out) == ["lock", "out-*.json"]
+    when = "between the two renames" if renamed else "before the first rename"
+    record(f"kill {when} of a fallback publish", 1, "(writer's own error)", f"{'new' if renamed else 'old'} output")
 
 
 @pytest.mark.parametrize("exc", [RuntimeError("boom"), KeyboardInterrupt()])
@@ -316,7 +407,11 @@ def test_atomic_write_names_path_on_disk_full(tmp_path, record):
 WRITER = r"""
 import sys, time, types
 pkg = types.ModuleType("murso_edge"); pkg.__path__ = [sys.argv[1] + "/murso_edge"]; sys.modules["murso_edge"] = pkg
+import os
+import murso_edge.io as mio
 from murso_edge.io import staged_dir
+if os.environ.get("MURSO_NO_EXCHANGE"):  # the journalled fallback of file systems without RENAME_EXCHANGE
+    mio._renameat2_exchange = lambda a, b: False
 out, start = sys.argv[2], int(sys.argv[3])
 print("ready", flush=True)
 for v in range(start, start + 10**6):
@@ -337,15 +432,18 @@ def _complete_version(out: Path) -> int:
 
 
 @pytest.mark.slow
-def test_sigkill_at_random_times_leaves_old_or_new(tmp_path, record):
+@pytest.mark.parametrize("exchange", [True, False])
+def test_sigkill_at_random_times_leaves_old_or_new(tmp_path, record, exchange):
     out = tmp_path / "out"
     rng = random.Random(13)
-    last, kills = -1, 0
+    last, kills, between = -1, 0, 0
+    env = {**os.environ, "MURSO_NO_EXCHANGE": "" if exchange else "1"}
     for it in range(24):
         p = subprocess.Popen(
             [sys.executable, "-c", WRITER, str(SRC), str(out), str((it + 1) * 10**6)],
             stdout=subprocess.PIPE,
             text=True,
+            env=env,
         )
         assert p.stdout.readline().strip() == "ready"
         if it == 0:
@@ -355,6 +453,13 @@ def test_sigkill_at_random_times_leaves_old_or_new(tmp_path, record):
         p.send_signal(signal.SIGKILL)
         p.wait()
         kills += 1
+        assert out.is_dir() or not exchange  # with the exchange there is no instant without an output
+        if not out.exists():  # killed between the fallback's two renames: the next run completes the publish first
+            assert (state_dir(out) / "publishing.json").is_file()
+            between += 1
+            with pytest.raises(RuntimeError), staged_dir(out):
+                raise RuntimeError("the next run fails, after recovery")
+        assert not out.is_symlink()
         v = _complete_version(out)  # raises unless out is one complete version
         assert v >= last
         last = v
@@ -364,7 +469,8 @@ def test_sigkill_at_random_times_leaves_old_or_new(tmp_path, record):
         (stage / "done.txt").write_text("7")
     assert _complete_version(out) == 7 and not litter(tmp_path)
     assert sorted(os.listdir(tmp_path)) == sorted(["out", state_dir(out).name])
-    record(f"SIGKILL at random times during publishing ({kills} kills)", -9, "-", f"{kills}/{kills} old or new")
+    how = "RENAME_EXCHANGE" if exchange else f"journalled fallback, {between} kills between its renames"
+    record(f"SIGKILL at random times during publishing ({kills} kills, {how})", -9, "-", f"{kills}/{kills} old or new")
 
 
 # ----------------------------------------------------------------------------------------------- CLI error path
@@ -670,8 +776,8 @@ def test_evaluate_json_over_model_refused(tiny_checkpoint, tmp_path, record):
     before = model.read_bytes()
     code, out = cli("evaluate", "--model", model, "--n", "2", "--json", model)
     line = one_error_line(out)
-    assert code == 2 and "the output is the input" in line and model.read_bytes() == before
-    record("evaluate --json names the model", code, "the output is the input ...", "model intact")
+    assert code == 2 and "--json would replace the input" in line and model.read_bytes() == before
+    record("evaluate --json names the model", code, "--json would replace the input ...", "model intact")
 
 
 def test_calibration_size_bounded(tmp_path, record):
@@ -1055,3 +1161,371 @@ def test_quantize_output_over_model_folder_refused(tiny_checkpoint, tmp_path, re
     line = one_error_line(out)
     assert code == 2 and str(models) in line and tree(models) == before and not litter(tmp_path)
     record("quantize with output: models", code, line.removeprefix("murso-edge: error: ")[:100], "models intact")
+
+
+# ----------------------------------------------------------------------------------------------- issue 23: file outputs
+
+ROOT = Path(__file__).resolve().parents[1]
+BUDGET = ["--budget", str(ROOT / "recipes" / "budgets" / "default.yaml")]
+LOOSE = ["--set", "defaults.esa_rel_max=100", "--set", "defaults.esa_abs_max=100"]
+
+
+def snapshot(*paths: Path) -> dict[str, str | None]:
+    """Bytes of every file under ``paths`` (links not followed at the top: a replaced link shows as a change)."""
+    out: dict[str, str | None] = {}
+    for p in paths:
+        if p.is_symlink():
+            out[str(p)] = "link -> " + os.readlink(p)
+        elif p.is_dir():
+            out.update({f"{p}/{k}": v for k, v in tree(p).items()})
+        else:
+            out[str(p)] = hashlib.sha256(p.read_bytes()).hexdigest() if p.exists() else None
+    return out
+
+
+def refused(args: list, protect: list[Path], *wants: str) -> str:
+    """Run a command that must be refused: exit 2, one line holding every ``want``, ``protect`` unchanged."""
+    before = snapshot(*protect)
+    code, out = cli(*args)
+    line = one_error_line(out)
+    assert code == 2, out
+    for want in wants:
+        assert want in line, line
+    assert snapshot(*protect) == before
+    return line.removeprefix("murso-edge: error: ")
+
+
+@pytest.fixture()
+def work(tmp_path, tiny_checkpoint, speed_src, monkeypatch):
+    """A working folder with a model, a SPEED folder and a user's docs/, as the cwd (paths in messages are short)."""
+    import shutil
+
+    monkeypatch.chdir(tmp_path)
+    shutil.copy(tiny_checkpoint, "m.pt")
+    shutil.copytree(speed_src, "DATA", symlinks=True)
+    Path("docs").mkdir()
+    Path("docs/gate.md").write_text("# how we gate\n")
+    return tmp_path
+
+
+def _short(line: str, root: Path) -> str:
+    return line.replace(f"{root}/", "").replace(str(root), ".")
+
+
+def test_release_card_md_over_the_model_refused(work, record):
+    line = refused(
+        ["release", "--checkpoint", "m.pt", "--out", "m2.pt", "--card-md", "m2.pt", "--n", "2"],
+        [Path("m.pt")],
+        "m2.pt: --card-md and --out name the same file",
+    )
+    assert not Path("m2.pt").exists() and sorted(os.listdir(".")) == ["DATA", "docs", "m.pt"]
+    record("release --out m2.pt --card-md m2.pt", 2, line, "nothing written")
+
+
+@pytest.mark.parametrize(
+    ("case", "args", "want"),
+    [
+        ("--card-md names the card beside --out", ["--out", "m2.pt", "--card-md", "m2.card.json"], "--card-md"),
+        ("--curve names the checkpoint", ["--out", "m2.pt", "--curve", "m.pt"], "--curve would replace the input"),
+        ("--curve is --card-md", ["--out", "m2.pt", "--curve", "c", "--card-md", "c"], "--card-md and --curve"),
+        ("--out through a symlink to the checkpoint", ["--out", "alias.pt"], "the same file under another name"),
+        ("--out a hard link of the checkpoint", ["--out", "hard.pt"], "a hard link to it"),
+    ],
+)
+def test_release_outputs_clash_refused(work, record, case, args, want):
+    Path("alias.pt").symlink_to("m.pt")
+    os.link("m.pt", "hard.pt")
+    line = refused(["release", "--checkpoint", "m.pt", *args, "--n", "2"], [Path("m.pt"), Path("alias.pt")], want)
+    assert not any(Path(p).exists() for p in ("m2.pt", "m2.card.json", "c"))
+    record(f"release {case}", 2, line, "checkpoint intact, nothing written")
+
+
+@pytest.mark.parametrize(
+    ("case", "args", "protect", "want"),
+    [
+        ("--json a symlink to the labels", ["--json", "DATA/lnk.json"], "DATA", "a file inside the input folder DATA"),
+        ("--json the labels through ..", ["--json", "docs/../DATA/train.json"], "DATA", "inside the input folder"),
+        ("--json and --submission one file", ["--json", "x.out", "--submission", "x.out"], "m.pt", "name the same"),
+        ("--json a hard link of the model", ["--json", "hard.pt"], "m.pt", "--json would replace the input m.pt"),
+        ("--submission the model through ..", ["--submission", "docs/../m.pt"], "m.pt", "--submission would replace"),
+        ("--json the running program", ["--json", "PROG"], "PROG", "a file inside the input folder"),
+    ],
+)
+def test_evaluate_outputs_clash_refused(work, record, case, args, protect, want):
+    import murso_edge
+
+    Path("DATA/lnk.json").symlink_to("train.json")
+    os.link("m.pt", "hard.pt")
+    prog = Path(murso_edge.__file__).parent / "metrics" / "esa.py"
+    args = [str(prog) if a == "PROG" else a for a in args]
+    keep = prog if protect == "PROG" else Path(protect)
+    line = refused(["evaluate", "--model", "m.pt", "--data", "DATA", "--split", "train", *args], [keep], want)
+    assert not Path("x.out").exists() and Path("DATA/lnk.json").is_symlink()
+    line = _short(line, work).replace(str(prog.parents[1]), "<murso_edge>")
+    record(f"evaluate {case}", 2, line, "inputs intact, nothing written")
+
+
+def test_calib_list_over_its_labels_refused(work, record):
+    line = refused(
+        ["calib-list", "--data", "DATA", "--n", "2", "--out", "DATA/train.json"],
+        [Path("DATA")],
+        "DATA/train.json: --out would replace a file inside the input folder DATA",
+    )
+    code, out = cli("calib-list", "--data", "DATA", "--n", "2", "--out", "DATA/cal.yaml")  # a new file there is fine
+    assert code == 0 and Path("DATA/cal.yaml").is_file(), out
+    record("calib-list --out DATA/train.json (the labels it reads)", 2, line, "labels intact")
+
+
+@pytest.mark.parametrize(
+    ("case", "args", "want"),
+    [
+        (
+            "score --json the labels",
+            ["score", "--submission", "sub.csv", "--labels", "DATA/train.json", "--json", "DATA/train.json"],
+            "--json would replace the input DATA/train.json",
+        ),
+        (
+            "score --json the submission",
+            ["score", "--submission", "sub.csv", "--labels", "DATA/train.json", "--json", "sub.csv"],
+            "--json would replace the input sub.csv",
+        ),
+        ("fit-table --json its --target YAML", ["fit-table", "--target", "t.yaml", "--json", "t.yaml"], "t.yaml"),
+        ("samples --out a YAML file", ["samples", "--out", "t.yaml", "--rows", "1", "--cols", "1"], "expected a .png"),
+        ("synth --out its --scene file", ["synth", "--out", "t.yaml", "--n", "1", "--scene", "t.yaml"], "t.yaml"),
+        ("train whose init model is its out_dir's model.pt", ["train", "--recipe", "run/r.yaml"], "run/model.pt"),
+    ],
+)
+def test_other_commands_outputs_clash_refused(work, record, case, args, want):
+    import shutil
+
+    labels = json.loads(Path("DATA/train.json").read_text())
+    Path("sub.csv").write_text(
+        "".join(",".join(map(str, [e["filename"], *e["q_vbs2tango"], *e["r_Vo2To_vbs_true"]])) + "\n" for e in labels)
+    )
+    shutil.copy(ROOT / "recipes" / "targets" / "zu3eg.yaml", "t.yaml")
+    Path("run").mkdir()
+    Path("run/model.pt").write_bytes(Path("m.pt").read_bytes())
+    Path("run/r.yaml").write_text(yaml.safe_dump({"out_dir": "run", "init": {"from_model": "run/model.pt"}}))
+    line = refused(args, [Path("sub.csv"), Path("t.yaml"), Path("DATA"), Path("run")], want)
+    record(case, 2, _short(line, work), "inputs intact")
+
+
+def test_atomic_write_refuses_noted_inputs(tmp_path, record):
+    """The write itself checks (not only the CLI options): an input noted while reading is protected too."""
+    from murso_edge.io import input_scope, note_input
+
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "train.json").write_text("labels")
+    os.link(data / "train.json", tmp_path / "hard.json")
+    (tmp_path / "link.json").symlink_to(data / "train.json")
+    with input_scope():
+        note_input(data)
+        for target in (data / "train.json", tmp_path / "link.json", data / "sub" / ".." / "train.json"):
+            with pytest.raises(UserError, match="would replace"), atomic_write(target) as f:
+                f.write("x")
+        note_input(data / "train.json")
+        with pytest.raises(UserError, match="a hard link to it"), atomic_write(tmp_path / "hard.json") as f:
+            f.write("x")
+        with atomic_write(data / "metrics.json") as f:  # a new file beside the data is allowed
+            f.write("{}")
+    assert (data / "train.json").read_text() == "labels" and (tmp_path / "link.json").is_symlink()
+    assert sorted(os.listdir(data)) == ["metrics.json", "train.json"]
+    record("a write (not an option) onto a noted input: link, .., hard link", 2, "would replace ...", "input intact")
+
+
+def test_gate_out_dir_over_a_user_folder_refused(work, tiny_int8, record):
+    line = refused(
+        ["gate", "--report", tiny_int8["out"] / "report.json", "--target", "zu3eg", "--out-dir", "docs", *BUDGET],
+        [Path("docs")],
+        "docs: folder holds files murso-edge did not write (e.g. gate.md)",
+    )
+    assert sorted(os.listdir(".")) == ["DATA", "docs", "m.pt"]
+    record("gate --out-dir docs (holds the user's gate.md)", 2, line, "docs intact")
+
+
+def test_gate_out_dir_into_a_quantize_output_refused(work, tiny_int8, record):
+    out = tiny_int8["out"]
+    line = refused(
+        ["gate", "--report", out / "report.json", "--target", "zu3eg", "--out-dir", out, *BUDGET],
+        [out],
+        "the output contains the input",
+    )
+    record("gate --out-dir the quantize output itself", 2, _short(line, out.parent), "output intact")
+
+
+def test_gate_output_nested_in_a_quantize_output_keeps_it_replaceable(tmp_path, record):
+    """The gate's default folder lies inside the quantize output: it is published as an output of its own, and the
+    next quantize run over that output still works (it used to be refused: "holds junit.xml")."""
+    out = tmp_path / "int8"
+    publish(out, "v1", kind="quantize")
+    with staged_dir(out / "gate-zu3eg", inputs=[out / "report.json"], kind="gate") as stage:
+        for name in ("gate.json", "gate.md", "junit.xml"):
+            (stage / name).write_text("{}")
+    assert (out / "gate-zu3eg" / "gate.json").is_file()
+    publish(out, "v2", kind="quantize")
+    assert tag_of(out) == "v2" and not litter(tmp_path)
+    record("gate output nested in a quantize output, then quantize again", 0, "-", "new output complete")
+
+
+def test_gate_summary_clashes_and_failures(work, tiny_int8, record, monkeypatch):
+    import shutil
+
+    shutil.copytree(tiny_int8["out"], "rep", symlinks=False)
+    monkeypatch.setenv("GITHUB_STEP_SUMMARY", "rep/report.json")
+    line = refused(
+        ["gate", "--report", "rep/report.json", "--target", "zu3eg", "--out-dir", "g", *BUDGET, *LOOSE],
+        [Path("rep")],
+        "GITHUB_STEP_SUMMARY would replace the input rep/report.json",
+    )
+    assert not Path("g").exists()
+    record("gate with GITHUB_STEP_SUMMARY naming its report", 2, line, "report intact, nothing written")
+    monkeypatch.setenv("GITHUB_STEP_SUMMARY", "g/gate.md")
+    line = refused(
+        ["gate", "--report", "rep/report.json", "--target", "zu3eg", "--out-dir", "g", *BUDGET], [], "overlap"
+    )
+    record("gate with GITHUB_STEP_SUMMARY inside its --out-dir", 2, line, "nothing written")
+    Path("ro").mkdir()
+    monkeypatch.setenv("GITHUB_STEP_SUMMARY", "ro")  # a folder: cannot be appended to
+    code, out = cli("gate", "--report", "rep/report.json", "--target", "zu3eg", "--out-dir", "g", *BUDGET, *LOOSE)
+    warn = one_error_line(out, "murso-edge: warning:")
+    assert code == 0 and "GITHUB_STEP_SUMMARY: could not append" in warn and "Traceback" not in out
+    assert json.loads(Path("g/gate.json").read_text())["passed"]
+    record("gate with a GITHUB_STEP_SUMMARY that cannot be written", code, warn, "gate outputs written; its exit code")
+
+
+@pytest.mark.parametrize(
+    ("sig", "code", "msg"), [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "SIGTERM")]
+)
+def test_gate_signals_one_line(work, tiny_int8, record, monkeypatch, sig, code, msg):
+    import murso_edge.budget.gate as gate_mod
+
+    def interrupted(*_a, **_k):
+        os.kill(os.getpid(), sig)
+        time.sleep(5)
+
+    monkeypatch.setattr(gate_mod, "evaluate_gate", interrupted)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        r = runner.invoke(
+            app,
+            ["gate", "--report", str(tiny_int8["out"] / "report.json"), "--target", "zu3eg", "--out-dir", "g", *BUDGET],
+        )
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert r.exit_code == code and msg in r.output and "Traceback" not in r.output and not Path("g").exists()
+    line = "murso-edge: interrupted" + (" (SIGTERM)" if code == 143 else "")
+    assert line in r.output
+    record(f"{sig.name} during gate", code, line, "nothing written")
+
+
+# ----------------------------------------------------------------------------------------------- issue 23: nesting
+
+
+def _nested(depth: int) -> str:
+    return "[" * depth + "]" * depth
+
+
+@pytest.mark.parametrize(
+    ("case", "text"),
+    [
+        ("5000 levels of lists", "a: " + _nested(5000) + "\n"),
+        ("65 levels of mappings", "".join("  " * i + f"k{i}:\n" for i in range(65)) + "  " * 65 + "v: 1\n"),
+        ("an alias that refers to itself", "a: &x [1, *x]\n"),
+    ],
+)
+def test_nested_yaml_recipe_refused(tmp_path, record, case, text):
+    p = tmp_path / "deep.yaml"
+    p.write_text(text)
+    line = refused(["quantize", "--recipe", p], [p], f"{p}: nested deeper than 64 levels")
+    record(f"recipe YAML: {case}", 2, line.replace(str(tmp_path) + "/", ""), "-")
+
+
+def test_alias_bomb_is_checked_quickly():
+    """9 levels of 9-fold aliases (387 million leaves if expanded): the depth walk visits each node once."""
+    from murso_edge.config import check_nesting
+
+    lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
+    lines += [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]" for i in range(1, 10)]
+    data = yaml.safe_load("\n".join(lines))
+    t0 = time.perf_counter()
+    check_nesting(data, "bomb.yaml")
+    assert time.perf_counter() - t0 < 1.0
+
+
+@pytest.mark.parametrize("command", ["export", "gate"])
+def test_nested_report_refused(tmp_path, record, command):
+    rep = tmp_path / "int8" / "report.json"
+    rep.parent.mkdir()
+    rep.write_text('{"files": ' + _nested(100_000) + "}")
+    extra = ["--out", tmp_path / "b"] if command == "export" else ["--target", "zu3eg", "--out-dir", tmp_path / "g"]
+    line = refused([command, "--report", rep, *extra, *(BUDGET if command == "gate" else [])], [rep], str(rep))
+    assert not (tmp_path / "b").exists() and not (tmp_path / "g").exists()
+    record(f"{command} --report nested 100,000 levels", 2, line.replace(str(tmp_path) + "/", ""), "nothing written")
+
+
+# ----------------------------------------------------------------------------------------------- issue 23: copies
+
+
+def _copy(tool: str, src: Path, dest: Path) -> Path:
+    """Copy the output folder ``src`` into ``dest`` with ``tool`` as an operator would; returns the copy."""
+    import shutil
+
+    dest.mkdir()
+    if tool == "rsync -a" and shutil.which("rsync") is None:
+        pytest.skip("rsync is not installed")
+    cmd = {
+        "cp -r": ["cp", "-r", str(src), str(dest)],
+        "rsync -a": ["rsync", "-a", str(src), f"{dest}/"],
+        "tar": ["sh", "-c", f"tar cf - -C '{src.parent}' '{src.name}' | tar xf - -C '{dest}'"],
+    }[tool]
+    subprocess.run(cmd, check=True, capture_output=True)
+    copy = dest / src.name
+    assert copy.is_dir() and not copy.is_symlink()
+    return copy
+
+
+@pytest.mark.parametrize("tool", ["cp -r", "rsync -a", "tar"])
+def test_copy_of_a_quantize_output_is_complete(tiny_int8, tmp_path, record, tool):
+    out = tiny_int8["out"]
+    assert out.is_dir() and not out.is_symlink()
+    copy = _copy(tool, out, tmp_path / "card")
+    rep = json.loads((copy / "report.json").read_text())
+    assert rep["files"]
+    for name, f in rep["files"].items():
+        assert hashlib.sha256((copy / name).read_bytes()).hexdigest() == f["sha256"], name
+    record(f"{tool} of a quantize output", 0, "-", f"all {len(rep['files'])} files, sha256 as in report.json")
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory, tiny_int8):
+    d = tmp_path_factory.mktemp("exported")
+    code, out = cli("export", "--recipe", tiny_int8["recipe"], "--out", d / "bundle")
+    assert code == 0, out
+    return d / "bundle"
+
+
+@pytest.mark.parametrize("tool", ["cp -r", "rsync -a", "tar"])
+def test_copy_of_a_bundle_verifies(exported, tmp_path, record, tool):
+    copy = _copy(tool, exported, tmp_path / "card")
+    assert sorted(os.listdir(copy)) == sorted(os.listdir(exported))
+    p = subprocess.run([sys.executable, str(copy / "run.py"), "--verify-only"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stdout + p.stderr
+    record(f"{tool} of an export bundle, then run.py --verify-only on the copy", 0, "-", "verified")
+
+
+def test_gate_fails_closed_on_a_bug(work, tiny_int8, record, monkeypatch):
+    """Other commands keep a bug's traceback (exit 1); the gate's exit 1 means "exceeded", so a bug is exit 2."""
+    import murso_edge.budget.gate as gate_mod
+
+    def broken(*_a, **_k):
+        raise ZeroDivisionError("a bug in a check")
+
+    monkeypatch.setattr(gate_mod, "evaluate_gate", broken)
+    line = refused(
+        ["gate", "--report", tiny_int8["out"] / "report.json", "--target", "zu3eg", "--out-dir", "g", *BUDGET],
+        [tiny_int8["out"]],
+        "gate could not evaluate: ZeroDivisionError: a bug in a check",
+    )
+    assert not Path("g").exists()
+    record("gate hits a bug (an unexpected exception)", 2, line, "nothing written")

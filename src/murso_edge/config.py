@@ -1,7 +1,9 @@
 """Loading YAML recipes into typed (pydantic) configs, with one-line errors naming the file and the field.
 
 A recipe is user input: an unknown key, a wrong type or a missing file must say which file, which field path and
-what was expected, so that a CI log line is enough to fix it.
+what was expected, so that a CI log line is enough to fix it. The shared YAML reader (:func:`read_yaml`)
+also bounds how deeply a document may nest (:data:`MAX_NESTING`, :func:`check_nesting`): a hostile ``[[[[...]]]]`` would
+otherwise end in a ``RecursionError`` traceback in the parser or in whatever walks the result next.
 """
 
 from __future__ import annotations
@@ -15,6 +17,27 @@ from pydantic import BaseModel, ValidationError
 from murso_edge.errors import UserError
 
 T = TypeVar("T", bound=BaseModel)
+MAX_NESTING = 64  # levels of mappings/lists; murso-edge's own files use fewer than 10
+
+
+def check_nesting(data: Any, source: Path | str, limit: int = MAX_NESTING) -> None:
+    """Refuse a document nested deeper than ``limit`` levels (or referring to itself through a YAML alias).
+
+    Iterative, so that the check itself cannot overflow the stack; a node shared through aliases is walked once
+    per depth it is reached at, so an alias bomb is cheap too.
+    """
+    deepest: dict[int, int] = {}
+    stack: list[tuple[Any, int]] = [(data, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if not isinstance(node, (dict, list, tuple)):
+            continue
+        if depth > limit:
+            raise UserError(f"{source}: nested deeper than {limit} levels (or refers to itself); refusing to read it")
+        if deepest.get(id(node), 0) >= depth:
+            continue
+        deepest[id(node)] = depth
+        stack.extend((child, depth + 1) for child in (node.values() if isinstance(node, dict) else node))
 
 
 def _format_validation(path: Path | str, err: ValidationError) -> str:
@@ -51,6 +74,9 @@ def read_yaml(path: Path | str) -> dict[str, Any]:
         mark = getattr(exc, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""
         raise UserError(f"{p}: not valid YAML{where}") from None
+    except RecursionError:  # the composer recurses once per level
+        raise UserError(f"{p}: nested deeper than {MAX_NESTING} levels; refusing to read it") from None
+    check_nesting(data, p)
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -83,8 +109,9 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> 
             raise UserError(f"--set {item!r}: empty field path")
         try:
             value = yaml.safe_load(raw)
-        except yaml.YAMLError:
+        except (yaml.YAMLError, RecursionError):
             raise UserError(f"--set {item!r}: the value is not valid YAML") from None
+        check_nesting(value, f"--set {key}")
         node: Any = data
         for part in parts[:-1]:
             node = _child(node, part, key, source, create=True)

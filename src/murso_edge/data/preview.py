@@ -9,6 +9,7 @@ import numpy as np
 
 from murso_edge.data.geometry import TANGO_KEYPOINTS, Camera, project
 from murso_edge.data.synthetic import SceneSpec, SyntheticDataset
+from murso_edge.io import atomic_write
 
 
 def sample_grid(
@@ -38,7 +39,11 @@ def sample_grid(
     if colors:
         _save_palette(out, grid, colors)
         return out
-    cv2.imwrite(str(out), grid)
+    ok, buf = cv2.imencode(Path(out).suffix or ".png", grid)
+    if not ok:
+        raise RuntimeError(f"could not encode {out}")
+    with atomic_write(out, "wb") as f:  # never half a picture, never over an input (murso_edge.io)
+        f.write(buf.tobytes())
     return out
 
 
@@ -58,4 +63,5 @@ def _save_palette(out: Path, grid: np.ndarray, colors: int) -> None:
     palette = np.concatenate([np.repeat(ramp[:, None], 3, axis=1).ravel(), np.array(KEYPOINT_BGR[::-1], np.uint8)])
     img = Image.fromarray(index, mode="P")
     img.putpalette(palette.tolist())
-    img.save(out, optimize=True)
+    with atomic_write(out, "wb") as f:  # never half a picture, never over an input (murso_edge.io)
+        img.save(f, format="PNG", optimize=True)
