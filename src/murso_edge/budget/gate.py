@@ -257,8 +257,24 @@ def evaluate_gate(
     }
 
 
-def load_budget(path: Path, overrides: list[str]) -> Budget:
-    return load_config(Budget, path, overrides)
+def load_budget(path: Path, overrides: list[str], also_known: tuple[str, ...] | list[str] = ()) -> Budget:
+    """The budget at ``path``; a ``targets:`` key that names no known profile is refused, since its limits would
+    never apply (a ``zu3egg`` typo let a failing model pass on the defaults). Known: the profiles found by name
+    (``available_targets``) and ``also_known`` (the name of a profile the gate was given by path)."""
+    from difflib import get_close_matches
+
+    from murso_edge.budget.targets import available_targets
+
+    budget = load_config(Budget, path, overrides)
+    known = sorted({*available_targets(), *also_known})
+    for name in budget.targets:
+        if name not in known:
+            near = get_close_matches(name, known, n=1)
+            hint = f"did you mean '{near[0]}'? " if near else ""
+            raise UserError(
+                f"{path}: field 'targets.{name}': no target profile of that name ({hint}known: {', '.join(known)})"
+            )
+    return budget
 
 
 def _fmt(v: float | None, unit: str) -> str:

@@ -225,7 +225,13 @@ def train(
     from murso_edge.train.loop import train as run_train
     from murso_edge.train.recipe import TrainRecipe
 
+    if max_images is not None and max_images < 1:  # 0 used to mean "no limit", a negative number "train nothing"
+        raise UserError(f"--max-images {max_images}: expected a number of images >= 1")
     cfg = load_config(TrainRecipe, recipe, set_)
+    if max_images is not None and max_images < cfg.batch_size:
+        raise UserError(
+            f"--max-images {max_images}: less than one batch ({cfg.batch_size} images): no step, no checkpoint"
+        )
     path = run_train(cfg, resume=resume, max_images=max_images, resume_from=resume_from)
     console.print(f"checkpoint: {path}")
 
@@ -374,7 +380,7 @@ def gate(
 
     try:
         prof = load_target(target)
-        bud = load_budget(budget, set_)
+        bud = load_budget(budget, set_, also_known=[prof.name])
         g = evaluate_gate(report, prof, bud, candidate, verify)
         default_out = (
             report.parent / f"gate-{prof.name}"

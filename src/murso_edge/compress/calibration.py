@@ -13,6 +13,7 @@ most every ``PROGRESS_INTERVAL_S`` seconds where there is none (a CI log).
 
 from __future__ import annotations
 
+import posixpath
 import sys
 import time
 from pathlib import Path
@@ -54,10 +55,15 @@ class CalibrationSet(BaseModel):
                 raise ValueError(f"unknown synthetic split {self.split!r}")
         elif not self.root or self.files is None:
             raise ValueError("'root' and 'files' are required for kind speed_list")
-        elif len(set(self.files)) != len(self.files):
-            seen: set[str] = set()
-            dup = next(f for f in self.files if f in seen or seen.add(f))
-            raise ValueError(f"'files' lists {dup!r} more than once")
+        else:
+            # 'a.jpg' and './a.jpg' are one image: it would weigh twice in the ranges
+            seen: dict[str, str] = {}
+            for f in self.files:
+                key = posixpath.normpath(f)
+                if key in seen:
+                    same = "more than once" if seen[key] == f else f"twice, as {seen[key]!r} and {f!r}"
+                    raise ValueError(f"'files' lists {key!r} {same}")
+                seen[key] = f
         return self
 
     @property
@@ -73,14 +79,16 @@ class CalibrationSet(BaseModel):
             cam = Camera.speed().resized(meta.preprocessing.input_width, meta.preprocessing.input_height)
             seed = self.seed if self.seed is not None else SPLIT_SEEDS[self.split]
             return SyntheticDataset(seed, int(self.n or 0), cam, self.scene or scene_of(meta))
-        from murso_edge.data.speed import SpeedDataset, Subset
+        from murso_edge.data.speed import SpeedDataset, Subset, normalised_name
 
         ds = SpeedDataset(Path(self.root or ""), self.split)
-        index = {name: i for i, (name, _, _) in enumerate(ds.entries)}
-        missing = [f for f in self.files or [] if f not in index]
+        # the label file holds each image once (SpeedDataset refuses two spellings of one file), so matching
+        # normalised names maps each listed image to its one entry
+        index = {normalised_name(name): i for i, (name, _, _) in enumerate(ds.entries)}
+        missing = [f for f in self.files or [] if normalised_name(f) not in index]
         if missing:
             raise UserError(f"calibration file list: {missing[0]!r} is not in {ds.labels_path}")
-        return Subset(ds, np.array([index[f] for f in self.files or []], dtype=np.int64))
+        return Subset(ds, np.array([index[normalised_name(f)] for f in self.files or []], dtype=np.int64))
 
 
 class PoseCalibrationReader(CalibrationDataReader):

@@ -2,9 +2,10 @@
 
 Labels are user input: every entry is validated when the split is opened, so a missing key, a non-unit or
 non-finite (NaN/Inf) pose, a file name that is absolute or climbs out of the split's image folder, a duplicate or
-a missing image file is reported once, as one line naming the file and the entry, before any work starts. Images
-are checked when read: an empty, truncated (JPEG without its end marker, PNG without IEND) or undecodable file is
-refused with its path.
+a missing image file, or one image listed twice under two spellings, is reported once, as one line naming the file
+and the entry, before any work starts. Images are checked when read: one whose header declares more pixels than
+``image_header.MAX_IMAGE_PIXELS`` or a side under ``MIN_IMAGE_SIDE`` is refused before it is decoded; an empty,
+truncated (JPEG without its end marker, PNG without IEND) or undecodable file is refused with its path.
 """
 
 from __future__ import annotations
@@ -12,8 +13,10 @@ from __future__ import annotations
 import csv
 import json
 import os
+import posixpath
 import re
 import shutil
+import stat
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -23,6 +26,7 @@ import numpy as np
 
 from murso_edge.data.base import PoseSample
 from murso_edge.data.geometry import Camera
+from murso_edge.data.image_header import ImageHeaderError, check_image_size
 from murso_edge.errors import BadDataError, UserError
 from murso_edge.io import atomic_write, current_version, guard_output_file, note_input, staged_dir
 from murso_edge.runtime.board import ImageError, decode_image
@@ -76,6 +80,12 @@ def check_filename(name: Any, where: str) -> str:
     return name
 
 
+def normalised_name(name: str) -> str:
+    """A label's file name as a path inside the image folder, so that 'a.jpg', './a.jpg' and 'x/../a.jpg' compare
+    equal (backslashes are kept: on POSIX they are part of a file name)."""
+    return posixpath.normpath(name)
+
+
 def label_pose(e: dict[str, Any], where: str) -> tuple[np.ndarray, np.ndarray]:
     """(q, t) of one labelled entry: 4 and 3 finite numbers, q of unit norm, t in front of the camera.
 
@@ -121,19 +131,28 @@ def _parse_entries(
     entries = read_label_entries(path)
     if labelled is None:  # decide from the first entry: SPEED's test files carry filenames only
         labelled = isinstance(entries[0], dict) and any(k in entries[0] for k in (*Q_KEYS, T_KEY))
-    out, seen = [], {}
+    out: list[tuple[str, np.ndarray | None, np.ndarray | None]] = []
+    seen: dict[object, int] = {}  # normalised name or (device, inode) -> entry index
     for i, e in enumerate(entries):
         where = f"{path}: entry {i}"
         if not isinstance(e, dict) or "filename" not in e:
             raise UserError(f"{where}: missing key 'filename'")
         name = check_filename(e["filename"], where)
         where += f" ({name})"
-        if name in seen:
-            raise UserError(f"{where}: duplicate of entry {seen[name]}")
-        seen[name] = i
         img = images / name
-        if not img.is_file():
+        try:
+            st = img.stat()
+        except OSError:
+            st = None
+        if st is None or not stat.S_ISREG(st.st_mode):
             raise UserError(f"{where}: image file not found: {img}")
+        # one image under two spellings ('a.jpg', './a.jpg', a symlink, another case on a case-insensitive disk)
+        # would count twice: compare the normalised name and the file itself (device and inode)
+        for key in (normalised_name(name), (st.st_dev, st.st_ino)):
+            if key in seen:
+                j = seen[key]
+                raise UserError(f"{where}: duplicate of entry {j} ({entries[j]['filename']!r}): the same image file")
+            seen[key] = i
         q = t = None
         if labelled:
             q, t = label_pose(e, where)
@@ -166,8 +185,9 @@ class SpeedDataset:
         name, q, t = self.entries[index]
         path = self.image_dir / name
         try:
+            check_image_size(path)  # before decoding: a small file can declare a huge image
             img = decode_image(path, grayscale=True)
-        except ImageError as exc:
+        except (ImageError, ImageHeaderError) as exc:
             raise BadDataError(str(exc)) from None
         return PoseSample(name, img, q, t)
 

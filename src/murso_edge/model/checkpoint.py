@@ -8,15 +8,17 @@ from the tensor shapes and the SPEED defaults fill in the rest.
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass, field, fields
+import difflib
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import torch
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from murso_edge.errors import UserError
 from murso_edge.io import atomic_write
+from murso_edge.model.orientation import OrientationBins
 from murso_edge.model.ursonet import MobileURSONet, ModelConfig
 
 FORMAT = "murso-edge-checkpoint"
@@ -26,6 +28,8 @@ READABLE_VERSIONS = (1, 2)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 RESIZE_METHODS = ("area", "pil_bilinear")
+# train_state: the optimiser and RNG state of a resumable training checkpoint (last.pt)
+TOP_LEVEL_KEYS = ("format", "format_version", "meta", "state_dict", "train_state")
 
 
 @dataclass
@@ -77,81 +81,150 @@ class CheckpointMeta:
 
     @classmethod
     def from_dict(cls, d: Any) -> CheckpointMeta:
-        """Parse and validate metadata read from an untrusted file; a bad field raises ``ValueError`` naming it."""
-        if not isinstance(d, dict):
-            raise ValueError("'meta' is not a mapping")
-        model = _section(d, "model", ModelConfig)
-        pre = _section(d, "preprocessing", Preprocessing)
-        training = d.get("training", {})
-        if not isinstance(training, dict):
-            raise ValueError("field 'meta.training' is not a mapping")
-        _check_model(model)
-        _check_preprocessing(pre)
-        return cls(model, pre, dict(training))
+        """Parse and validate metadata read from an untrusted file; a bad field raises ``ValueError`` naming it.
 
-
-def _section(d: dict[str, Any], name: str, cls: type) -> Any:
-    raw = d.get(name, {})
-    if not isinstance(raw, dict):
-        raise ValueError(f"field 'meta.{name}' is not a mapping")
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(raw) - known)
-    if unknown:
-        raise ValueError(f"field 'meta.{name}.{unknown[0]}': unknown key")
-    vals = dict(raw)
-    for k in ("mean", "std", "kept_bins"):
-        if k in vals and isinstance(vals[k], list):
-            vals[k] = tuple(vals[k])
-    return cls(**vals)
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _check_model(m: ModelConfig) -> None:
-    if m.bins is not None and (not _is_int(m.bins) or not 2 <= m.bins <= 64):
-        raise ValueError(f"field 'meta.model.bins': expected null or an integer in [2, 64], got {m.bins!r}")
-    if not isinstance(m.width_mult, (int, float)) or not 0.1 <= float(m.width_mult) <= 4:
-        raise ValueError(f"field 'meta.model.width_mult': expected a number in [0.1, 4], got {m.width_mult!r}")
-    if not isinstance(m.dropout, (int, float)) or not 0 <= float(m.dropout) < 1:
-        raise ValueError(f"field 'meta.model.dropout': expected a number in [0, 1), got {m.dropout!r}")
-    if m.position_encoding not in ("xyz", "uv_logz"):
-        raise ValueError(
-            f"field 'meta.model.position_encoding': expected 'xyz' or 'uv_logz', got {m.position_encoding!r}"
-        )
-    for name in ("num_features", "ori_rank"):
-        v = getattr(m, name)
-        if v is not None and (not _is_int(v) or v < 1):
-            raise ValueError(f"field 'meta.model.{name}': expected null or a positive integer, got {v!r}")
-    if m.kept_bins is not None:
-        if m.bins is None or not all(_is_int(i) for i in m.kept_bins):
-            raise ValueError(
-                "field 'meta.model.kept_bins': expected integer bin indices of a soft-classification model"
-            )
+        The schema (:class:`MetaSchema`) refuses unknown or misspelt sections and keys and wrong types: a
+        ``preprocesing`` typo would otherwise run the model on the default 384x240 input without a word.
+        """
         try:
-            m.orientation_bins()
-        except ValueError as exc:
-            raise ValueError(f"field 'meta.model.kept_bins': {exc}") from None
+            s = MetaSchema.model_validate(d)
+        except ValidationError as err:
+            raise ValueError(_schema_error(err)) from None
+        m, p = s.model, s.preprocessing
+        kept = None if m.kept_bins is None else tuple(m.kept_bins)
+        model = ModelConfig(m.bins, m.width_mult, m.dropout, m.position_encoding, m.num_features, kept, m.ori_rank)
+        pre = Preprocessing(p.input_width, p.input_height, p.grayscale_to_rgb, tuple(p.mean), tuple(p.std), p.resize)
+        return cls(model, pre, dict(d.get("training") or {}))
 
 
-def _check_preprocessing(p: Preprocessing) -> None:
-    for name in ("input_width", "input_height"):
-        v = getattr(p, name)
-        if not _is_int(v) or not 8 <= v <= 8192:
-            raise ValueError(f"field 'meta.preprocessing.{name}': expected an integer in [8, 8192], got {v!r}")
-    for name in ("mean", "std"):
-        v = getattr(p, name)
-        if not (
-            isinstance(v, tuple) and len(v) == 3 and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)
-        ):
-            raise ValueError(f"field 'meta.preprocessing.{name}': expected three finite numbers, got {v!r}")
-    if any(float(x) <= 0 for x in p.std):
-        raise ValueError("field 'meta.preprocessing.std': every value must be > 0")
-    if p.resize not in RESIZE_METHODS:
-        raise ValueError(f"field 'meta.preprocessing.resize': expected one of {RESIZE_METHODS}, got {p.resize!r}")
-    if not isinstance(p.grayscale_to_rgb, bool):
-        raise ValueError("field 'meta.preprocessing.grayscale_to_rgb': expected true or false")
+# ------------------------------------------------------------------------------------------- the metadata schema
+
+
+class _Section(BaseModel):
+    """Strict: no unknown keys, no coercion (``"384"`` is not an integer, ``1`` is not ``true``), finite numbers."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+
+PositiveInt = Annotated[int, Field(ge=1)]
+Triple = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+class ModelSchema(_Section):
+    """``meta.model``: mirrors :class:`~murso_edge.model.ursonet.ModelConfig` (a test keeps the two in step).
+
+    Defaults where murso-edge itself leaves a key out (an unpruned head has no ``num_features``, ``kept_bins``,
+    ``ori_rank``) or where older files do; the weights' shapes are checked against the result when loading."""
+
+    bins: Annotated[int, Field(ge=2, le=64)] | None = 8
+    width_mult: float = Field(1.0, ge=0.1, le=4)
+    dropout: float = Field(0.2, ge=0, lt=1)
+    position_encoding: Literal["xyz", "uv_logz"] = "xyz"
+    num_features: PositiveInt | None = None
+    kept_bins: list[Annotated[int, Field(ge=0)]] | None = None
+    ori_rank: PositiveInt | None = None
+
+    @model_validator(mode="after")
+    def _kept_bins_fit(self) -> ModelSchema:
+        if self.kept_bins is not None:
+            if self.bins is None:
+                raise ValueError("kept_bins needs a soft-classification model (bins), not regression")
+            try:
+                OrientationBins(self.bins, tuple(self.kept_bins))
+            except ValueError as exc:
+                raise ValueError(f"kept_bins: {exc}") from None
+        return self
+
+
+class PreprocessingSchema(_Section):
+    """``meta.preprocessing``: every field required. murso-edge always writes them all, and a missing input size
+    or normalisation cannot be told from the weights: a default would silently feed the network the wrong tensor."""
+
+    input_width: int = Field(ge=8, le=8192)
+    input_height: int = Field(ge=8, le=8192)
+    grayscale_to_rgb: bool
+    mean: Triple
+    std: Annotated[list[Annotated[float, Field(gt=0)]], Field(min_length=3, max_length=3)]
+    resize: Literal["area", "pil_bilinear"]
+
+
+class TrainingSchema(_Section):
+    """``meta.training``: how the weights were made, as the trainer (``_training_meta``) and the runner write it.
+
+    :class:`CheckpointMeta` keeps it as the plain mapping (``release`` copies it onto the model card); the schema
+    checks its keys and the types readers rely on. ``recipe`` is the training recipe as it was then (its schema may
+    have moved on since) and is not re-validated, except ``recipe.data.scene``, from which ``scene_of`` renders the
+    synthetic evaluation images."""
+
+    recipe: dict[str, Any] | None = None
+    images_seen: Annotated[int, Field(ge=0)] | None = None
+    epochs: float | None = Field(None, ge=0)
+    wall_s: float | None = Field(None, ge=0)
+    device: str | None = None
+    threads: PositiveInt | None = None
+    torch: str | None = None
+    data: str | None = None
+    compressed_by: dict[str, Any] | None = None
+    distributed: dict[str, Any] | None = None
+
+    @model_validator(mode="after")
+    def _scene(self) -> TrainingSchema:
+        data = (self.recipe or {}).get("data")
+        if data is not None and not isinstance(data, dict):
+            raise ValueError("recipe.data: expected a mapping")
+        scene = (data or {}).get("scene")
+        if scene is not None:
+            from murso_edge.data.synthetic import SceneSpec
+
+            try:
+                SceneSpec.model_validate(scene)
+            except ValidationError as err:
+                first = err.errors()[0]
+                loc = ".".join(str(p) for p in first["loc"])
+                raise ValueError(f"recipe.data.scene.{loc}: {first['msg']}") from None
+        return self
+
+
+class MetaSchema(_Section):
+    """A checkpoint's ``meta`` mapping (also the ``murso_edge`` metadata entry of the ONNX artifacts)."""
+
+    model: ModelSchema
+    preprocessing: PreprocessingSchema
+    training: TrainingSchema = TrainingSchema()
+
+
+def _schema_error(err: ValidationError) -> str:
+    """One error as one line (``field 'meta.preprocesing': unknown key (did you mean 'preprocessing'?)``): an unknown
+    key first, since a misspelt section also makes the real one missing and the typo is what to fix."""
+    errors = err.errors()
+    first = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
+    loc = tuple(str(p) for p in first["loc"])
+    where = f"field 'meta.{'.'.join(loc)}'" if loc else "'meta'"
+    kind, got = first["type"], first.get("input")
+    if kind == "extra_forbidden":
+        known = _known_keys(loc[:-1])
+        near = difflib.get_close_matches(loc[-1], known, n=1)
+        what = "unknown key" + (f" (did you mean '{near[0]}'?)" if near else f" (known: {', '.join(known)})")
+    elif kind == "missing":
+        what = "required field missing"
+    elif kind == "model_type":
+        what = f"expected a mapping, got {type(got).__name__}"
+    else:
+        msg = first["msg"].removeprefix("Value error, ")
+        what = msg if isinstance(got, dict) else f"{msg}, got {got!r}"
+    more = f" (+{len(errors) - 1} more)" if len(errors) > 1 else ""
+    return f"{where}: {what}{more}"
+
+
+def _known_keys(loc: tuple[str, ...]) -> list[str]:
+    """The keys the schema allows at ``loc``, a path of section names below ``meta``."""
+    schema: type[BaseModel] = MetaSchema
+    for part in loc:
+        ann = schema.model_fields[part].annotation if part in schema.model_fields else None
+        if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
+            return []
+        schema = ann
+    return list(schema.model_fields)
 
 
 def atomic_torch_save(obj: Any, path: Path | str) -> None:
@@ -237,6 +310,11 @@ def load_checkpoint(path: Path | str, expect_bins: int | None | str = "any") -> 
 def model_from_object(obj: Any, path: Path) -> tuple[MobileURSONet, CheckpointMeta]:
     """Build the model a loaded checkpoint object describes (murso-edge format v1/v2, or a plain state_dict)."""
     if isinstance(obj, dict) and obj.get("format") == FORMAT:
+        unknown = sorted(str(k) for k in obj if k not in TOP_LEVEL_KEYS)
+        if unknown:
+            near = difflib.get_close_matches(unknown[0], TOP_LEVEL_KEYS, n=1)
+            hint = f"did you mean '{near[0]}'?" if near else f"known: {', '.join(TOP_LEVEL_KEYS)}"
+            raise UserError(f"{path}: field '{unknown[0]}': unknown key ({hint})")
         version = obj.get("format_version")
         if version not in READABLE_VERSIONS:
             raise UserError(f"{path}: field 'format_version': {version!r} is not one of {READABLE_VERSIONS}")
