@@ -4,8 +4,16 @@ The trained head is far from full rank (its K rows are logits of neighbouring ro
 rank-r factorisation keeps most of it for r (F + K) + K instead of F K + K parameters. Plain SVD minimises the
 weights' Frobenius error; with calibration statistics (``whiten``) the SVD is taken of ``W Sigma^1/2`` instead, which
 minimises the expected squared logit error E||(W - W') (f - mu)||^2 on those images (the deleted directions' mean
-output goes into the bias), the optimum of the logit error for a linear head. The singular values are split evenly
-between the two factors (sqrt(S) on each), which keeps their ranges alike for int8 quantization later.
+output goes into the bias), the optimum of the logit error for a linear head.
+
+The product decides the float model; how it is split into two factors decides the int8 one, because the rank-r
+intermediate between them is quantized with one per-tensor range set on the calibration images. The factors are
+always those of the plain SVD of the chosen product, sqrt(S) on each side: the first factor's rows orthogonal,
+both factors with the same gain per intermediate channel. The whitened SVD's own factors (``sqrt(S) V^T
+Sigma^-1/2``) are not used, because ``Sigma^-1/2`` of a covariance from fewer images than features amplifies the
+directions those images did not span: with 8 calibration images the intermediate's range on them was [-25, 193]
+and 99 % of other images' values fell outside their channel's calibration range, +23 % ESA after int8 PTQ against
++2 % with the re-split factors on 500 images (docs/pruning.md, "The int8 intermediate of a low-rank head").
 """
 
 from __future__ import annotations
@@ -75,26 +83,37 @@ def choose_rank(
     return int(min(r, full))
 
 
+def balanced_factors(w: torch.Tensor, rank: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(first (r, F), second (K, r)) with ``second @ first`` the best rank-r approximation of ``w`` (``w`` itself
+    when its rank is at most r): ``sqrt(S_r) V_r^T`` and ``U_r sqrt(S_r)`` of the SVD ``w = U S V^T``.
+
+    Balanced: ``first @ first.T == second.T @ second == diag(S_r)``, so the intermediate channel i has gain
+    sqrt(S_i) in both factors and the first factor's spectral norm is the smallest any split can have,
+    sqrt(S_1): the intermediate of any input f is bounded by sqrt(S_1) ||f||.
+    """
+    u, s, vh = torch.linalg.svd(w, full_matrices=False)
+    root = s[:rank].sqrt()
+    return root[:, None] * vh[:rank], u[:, :rank] * root[None, :]
+
+
 def factor_head(model: MobileURSONet, rank: int, stats: FeatureStats | None = None) -> MobileURSONet:
     """A copy of ``model`` whose orientation head is the best rank-``rank`` factorisation of the current one.
 
-    An already low-rank head is re-factored from the product of its factors.
+    An already low-rank head is re-factored from the product of its factors. Whitened or not, the factors are
+    :func:`balanced_factors` of the rank-``rank`` product (see the module docstring for why).
     """
     w, b = ori_matrix(model)
     k, f = w.shape
     if not 1 <= rank <= min(f, k):
         raise ValueError(f"rank must be in [1, {min(f, k)}], got {rank}")
     if stats is None:
-        u, s, vh = torch.linalg.svd(w, full_matrices=False)
-        right = vh[:rank]
+        first, second = balanced_factors(w, rank)
     else:
         sq, inv_sq = stats.sqrt_and_inverse()
         u, s, vh = torch.linalg.svd(w @ sq, full_matrices=False)
-        right = vh[:rank] @ inv_sq
-    root = s[:rank].sqrt()
-    first, second = root[:, None] * right, u[:, :rank] * root[None, :]
-    if stats is not None:  # what the deleted directions output on average goes into the bias
-        b = b + (w - second @ first) @ stats.mean
+        product = (u[:, :rank] * s[:rank]) @ (vh[:rank] @ inv_sq)  # the whitened optimum, of rank ``rank``
+        b = b + (w - product) @ stats.mean  # what the deleted directions output on average goes into the bias
+        first, second = balanced_factors(product, rank)
     m = clone_model(model)
     lin1, lin2 = nn.Linear(f, rank, bias=False), nn.Linear(rank, k)
     with torch.no_grad():
