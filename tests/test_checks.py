@@ -279,6 +279,14 @@ def test_huge_declared_image_refused_before_decoding(speed_root, monkeypatch):
         ds[1]
 
 
+def test_evaluate_on_a_folder_with_a_huge_image_exits_2_in_one_line(speed_root, tiny_checkpoint):
+    name = json.loads((speed_root / "train.json").read_text())[3]["filename"]
+    (speed_root / "images" / "train" / name).write_bytes(_png_header_only(20000, 20000))
+    args = ["evaluate", "--model", str(tiny_checkpoint), "--data", str(speed_root), "--split", "train"]
+    line = _one_line_exit_2(runner.invoke(app, args))
+    assert name in line and "20000 x 20000" in line
+
+
 @pytest.mark.parametrize(("w", "h"), [(1, 1), (31, 200), (200, 8)])
 def test_images_too_small_to_hold_the_target_are_refused(speed_root, w, h):
     name = json.loads((speed_root / "train.json").read_text())[0]["filename"]

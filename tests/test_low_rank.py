@@ -12,7 +12,6 @@ from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.prune.head import FeatureStats, ori_matrix
 from murso_edge.prune.low_rank import balanced_factors, factor_head
 
-
 F = 160  # head inputs: a pruned backbone width keeps the covariance algebra fast
 
 
