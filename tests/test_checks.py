@@ -287,33 +287,37 @@ def test_evaluate_on_a_folder_with_a_huge_image_exits_2_in_one_line(speed_root, 
     assert name in line and "20000 x 20000" in line
 
 
-@pytest.mark.parametrize(("w", "h"), [(1, 1), (31, 200), (200, 8)])
+@pytest.mark.parametrize(("w", "h"), [(1, 1), (15, 200), (200, 8)])
 def test_images_too_small_to_hold_the_target_are_refused(speed_root, w, h):
     name = json.loads((speed_root / "train.json").read_text())[0]["filename"]
     (speed_root / "images" / "train" / name).write_bytes(cv2.imencode(".png", np.zeros((h, w), np.uint8))[1].tobytes())
     ds = SpeedDataset(speed_root, "train")
-    with pytest.raises(BadDataError, match=rf"{w} x {h} pixels, a side below the minimum of 32"):
+    with pytest.raises(BadDataError, match=rf"{w} x {h} pixels, a side below the minimum of 16"):
         ds[0]
     assert ds[1].image.shape == (40, 64)  # the others still read
 
 
 def test_limits_are_the_documented_ones(tmp_path):
-    # docs/data.md: at most 4096 x 4096 pixels, each side at least 32 (MobileNet-v2's stride)
-    assert image_header.MAX_IMAGE_PIXELS == 4096 * 4096 and image_header.MIN_IMAGE_SIDE == 32
+    # docs/data.md: at most 4096 x 4096 pixels, each side at least 16 (the renderer's smallest side)
+    assert image_header.MAX_IMAGE_PIXELS == 4096 * 4096 and image_header.MIN_IMAGE_SIDE == 16
     p = tmp_path / "edge.png"
     p.write_bytes(_png_header_only(4096, 4096))
     assert check_image_size(p) == (4096, 4096)
     p.write_bytes(_png_header_only(4097, 4096))
     with pytest.raises(ImageHeaderError):
         check_image_size(p)
-    p.write_bytes(_png_header_only(32, 32))
-    assert check_image_size(p) == (32, 32)
+    p.write_bytes(_png_header_only(16, 16))
+    assert check_image_size(p) == (16, 16)
+    p.write_bytes(_png_header_only(16, 15))
+    with pytest.raises(ImageHeaderError):
+        check_image_size(p)
 
 
 @pytest.mark.parametrize(
     ("data", "match"),
     [
-        (b"GIF89a" + b"\x00" * 40, "not a JPEG, PNG or BMP image"),
+        (b"GIF89a" + b"\x00" * 40, r"not a readable image \(not a JPEG, PNG or BMP file\)"),
+        (b"", "empty image file"),
         (b"\x89PNG\r\n\x1a\n\x00\x00\x00\x0dIDAT" + b"\x00" * 12, "no IHDR chunk first"),
         (b"\xff\xd8\xff\xe0\x00\x10JFIF", "truncated JPEG"),
         (b"\xff\xd8\xff\xda\x00\x08" + b"\x00" * 30, "no frame header before the image data"),

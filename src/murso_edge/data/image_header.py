@@ -10,9 +10,10 @@ Limits (docs/data.md):
 
 - at most ``MAX_IMAGE_PIXELS`` = 4096 x 4096 = 16.8 M pixels, 7.3x a 1920 x 1200 SPEED frame (50 MB decoded as
   colour); a SPEED+ or SPEED frame, or anything a camera of that class takes, fits.
-- each side at least ``MIN_IMAGE_SIDE`` = 32 pixels: MobileNet-v2 reduces its input 32-fold, so a side below 32
-  pixels holds less than one cell of the backbone's last feature map; an image that small (a 1 x 1 placeholder, a
-  thumbnail) cannot show the spacecraft, and scaling it up to the network input would only score an invented pose.
+- each side at least ``MIN_IMAGE_SIDE`` = 16 pixels, the smallest side the renderer draws: the 0.74 m body spans
+  13 % of the width at SPEED's median 9 m (0.74 / 9 x 3003 px of 1920), 2 pixels of a 16-pixel side and less
+  further out, so a smaller image (a 1 x 1 placeholder, a thumbnail) cannot show the target, and scaling it up to
+  the network input would only score an invented pose.
 
 Standard library only, no murso_edge imports: the board runtime can carry a copy of this file unchanged.
 """
@@ -24,7 +25,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 MAX_IMAGE_PIXELS = 4096 * 4096
-MIN_IMAGE_SIDE = 32
+MIN_IMAGE_SIDE = 16
 FORMATS = ("JPEG", "PNG", "BMP")
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -75,6 +76,8 @@ def image_size(path: Path | str) -> tuple[str, int, int]:
     path = Path(path)
     with path.open("rb") as f:
         head = f.read(26)
+        if not head:
+            raise ImageHeaderError(f"{path}: empty image file")
         if head[:3] == b"\xff\xd8\xff":
             f.seek(2)
             return ("JPEG", *_jpeg_size(f, path))
@@ -92,7 +95,7 @@ def image_size(path: Path | str) -> tuple[str, int, int]:
             else:
                 raise ImageHeaderError(f"{path}: malformed BMP (info header of {dib} bytes)")
             return "BMP", abs(width), abs(height)  # a negative height is a top-down bitmap
-    raise ImageHeaderError(f"{path}: not a {', '.join(FORMATS[:-1])} or {FORMATS[-1]} image")
+    raise ImageHeaderError(f"{path}: not a readable image (not a {', '.join(FORMATS[:-1])} or {FORMATS[-1]} file)")
 
 
 def check_image_size(
