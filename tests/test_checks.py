@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import struct
+import typing
 import zlib
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from murso_edge.data.speed import SpeedDataset, write_speed_folder
 from murso_edge.data.synthetic import SyntheticDataset
 from murso_edge.errors import BadDataError, UserError
 from murso_edge.model.checkpoint import (
+    RESIZE_METHODS,
     CheckpointMeta,
     ModelSchema,
     Preprocessing,
@@ -141,6 +143,7 @@ def test_schema_mirrors_the_dataclasses():
     # a field added to ModelConfig / Preprocessing must be added to the schema, or its checkpoints would not load
     assert set(ModelSchema.model_fields) == {f.name for f in dataclasses.fields(ModelConfig)}
     assert set(PreprocessingSchema.model_fields) == {f.name for f in dataclasses.fields(Preprocessing)}
+    assert typing.get_args(PreprocessingSchema.model_fields["resize"].annotation) == RESIZE_METHODS
     meta = CheckpointMeta(ModelConfig(bins=8, kept_bins=(0, 3, 9), ori_rank=4), Preprocessing(96, 60))
     assert CheckpointMeta.from_dict(json.loads(json.dumps(meta.to_dict()))) == meta
 
