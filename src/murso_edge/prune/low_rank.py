@@ -12,9 +12,9 @@ always those of the plain SVD of the chosen product, sqrt(S) on each side: the f
 both factors with the same gain per intermediate channel. The whitened SVD's own factors (``sqrt(S) V^T
 Sigma^-1/2``) are not used, because ``Sigma^-1/2`` of a covariance from fewer images than features amplifies the
 directions those images did not span: with 8 calibration images the intermediate's range on them was [-25, 193]
-and 99 % of other images' values fell outside their channel's calibration range, +23 % ESA after int8 PTQ against
-+2 % with the re-split factors on 500 images (docs/pruning.md, "The int8 intermediate of a low-rank head").
-"""
+and 99 % of other images' values fell outside their channel's calibration range: +23.8 % +- 3.0 ESA after int8 PTQ
+on 500 images, against +0.5 % +- 1.1 with these factors (docs/pruning.md, "The int8 intermediate of a low-rank
+head")."""
 
 from __future__ import annotations
 
