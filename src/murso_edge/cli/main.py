@@ -261,7 +261,13 @@ def train(
     from murso_edge.train.loop import train as run_train
     from murso_edge.train.recipe import TrainRecipe
 
+    if max_images is not None and max_images < 1:  # 0 used to mean "no limit", a negative number "train nothing"
+        raise UserError(f"--max-images {max_images}: expected a number of images >= 1")
     cfg = load_config(TrainRecipe, recipe, set_)
+    if max_images is not None and max_images < cfg.batch_size:
+        raise UserError(
+            f"--max-images {max_images}: less than one batch ({cfg.batch_size} images): no step, no checkpoint"
+        )
     from murso_edge.io import claim_output, note_input, updates_in_place
 
     note_input(cfg.init.from_model if cfg.init else None, cfg.data.root)
@@ -422,7 +428,7 @@ def gate(
         claim_output(summary_file, "GITHUB_STEP_SUMMARY", append=True)
     with _fail_closed("gate could not evaluate: ", prefix_user_errors=True):
         prof = load_target(target)
-        bud = load_budget(budget, set_)
+        bud = load_budget(budget, set_, also_known=[prof.name])
         g = evaluate_gate(report, prof, bud, candidate, verify)
     out = out_dir or report.parent / (
         f"gate-{prof.name}" if candidate is None else f"gate-{prof.name}-{g['candidate']}"
