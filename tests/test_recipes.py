@@ -61,7 +61,15 @@ def _checkpoint_bins(path: str) -> int:
 @pytest.mark.parametrize("path", sorted((ROOT / "recipes").glob("train-*.yaml")), ids=lambda p: p.name)
 def test_train_recipes_parse(path):
     r = load_config(TrainRecipe, path)
-    assert _kept(yaml.safe_load(path.read_text()), r.model_dump(mode="json")) == []
+    written = yaml.safe_load(path.read_text())
+    scene = written.get("data", {}).get("scene")
+    if isinstance(scene, str):  # a preset name stands for the preset file's fields (read here from the file itself)
+        from murso_edge.data.scenes import load_scene
+
+        fields = load_scene(scene).scene.model_dump(mode="json")
+        assert fields != type(r.data.scene)().model_dump(mode="json"), "a named preset should differ from v1"
+        written["data"]["scene"] = fields
+    assert _kept(written, r.model_dump(mode="json")) == []
     assert r.total_images >= r.batch_size and r.val_every_images <= r.total_images
 
 
