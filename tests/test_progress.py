@@ -44,21 +44,21 @@ def test_plain_lines_are_throttled_and_give_done_total_and_eta():
     clock, stream = FakeClock(), io.StringIO()
     p = Progress("qat", 100, stream=stream, interval=10, clock=clock)
     clock.t += 4
-    p.update(10)  # 4 s after the first line: not due
+    p.update(10)  # the first unit of work: the first line (10 images in 4 s -> 90 left at 2.5 img/s = 36 s)
     clock.t += 6
-    p.update(15, {"loss": 0.5})  # 10 s: due; 25 images in 10 s -> 75 left at 2.5 img/s = 30 s
+    p.update(15)  # 6 s after the first line: not due
     clock.t += 5
-    p.update(25)  # 5 s after the last line: not due
+    p.update(25, {"loss": 0.5})  # 11 s: due; 50 images in 15 s -> 50 left at 3.33 img/s = 15 s
     clock.t += 105
     p.update(50)  # reached the total: the closing line reports it, no "ETA 0" line
     p.close()
     p.close()  # idempotent
     lines = _lines(stream)
-    assert [(m["done"], m["total"]) for m in lines] == [("0", "100"), ("25", "100"), ("100", "100")]
+    assert [(m["done"], m["total"]) for m in lines] == [("10", "100"), ("50", "100"), ("100", "100")]
     first, mid, last = lines
-    assert first["stage"] == "qat" and first["unit"] == "images" and first["elapsed"] == "0:00:00"
-    assert first["eta"] is None  # no rate yet
-    assert mid["pct"] == "25" and _seconds(mid["elapsed"]) == 10 and _seconds(mid["eta"]) == 30
+    assert first["stage"] == "qat" and first["unit"] == "images" and first["elapsed"] == "0:00:04"
+    assert _seconds(first["eta"]) == 36 and first["stats"] == ""
+    assert mid["pct"] == "50" and _seconds(mid["elapsed"]) == 15 and _seconds(mid["eta"]) == 15
     assert mid["stats"] == ", loss 0.5"
     assert last["done_in"] == "0:02:00" and last["stats"] == ", loss 0.5"
 
@@ -84,12 +84,12 @@ def test_stats_callable_is_evaluated_only_when_a_line_is_printed():
     for _ in range(9):
         clock.t += 1
         p.update(1, stats)
-    assert calls == []  # 9 s, interval 15: nothing printed, nothing computed
+    assert calls == [1]  # the first line only: 8 s more, interval 15: nothing printed, nothing computed
     clock.t += 20
     p.update(1, stats)
     p.close()
     last = stream.getvalue().splitlines()[-1]
-    assert len(calls) == 1 and last.startswith("evaluate: 10/10 images (100 %), esa 0.125, done in")
+    assert len(calls) == 2 and last.startswith("evaluate: 10/10 images (100 %), esa 0.125, done in")
 
 
 def test_interval_from_the_environment(monkeypatch):
@@ -98,7 +98,7 @@ def test_interval_from_the_environment(monkeypatch):
     with Progress("equalize calibration pass", 4, stream=stream) as p:
         for _ in range(3):
             p.update(1)
-    assert [m["done"] for m in _lines(stream)] == ["0", "1", "2", "3", "3"]  # every update, then the last line
+    assert [m["done"] for m in _lines(stream)] == ["1", "2", "3", "3"]  # every update, then the last line
     for bad in ("soon", "-1", "nan"):
         monkeypatch.setenv(INTERVAL_ENV, bad)
         with pytest.raises(UserError, match=rf"{INTERVAL_ENV}='{bad}': expected a number of seconds >= 0"):
@@ -109,11 +109,13 @@ def test_default_interval_is_15_s(monkeypatch):
     monkeypatch.delenv(INTERVAL_ENV, raising=False)
     clock, stream = FakeClock(), io.StringIO()
     p = Progress("x", 100, stream=stream, clock=clock)
+    clock.t += 1
+    p.update(1)  # the first line
     clock.t += 14.9
     p.update(1)
     clock.t += 0.2
     p.update(1)
-    assert [m["done"] for m in _lines(stream)] == ["0", "2"]
+    assert [m["done"] for m in _lines(stream)] == ["1", "3"]
 
 
 def test_disabled_and_follower_ranks_print_nothing(monkeypatch):
@@ -128,7 +130,7 @@ def test_disabled_and_follower_ranks_print_nothing(monkeypatch):
     monkeypatch.setenv("RANK", "0")
     with Progress("qat calibrate (min/max)", 10, stream=stream, interval=0) as p:
         p.update(10)
-    assert stream.getvalue().count("qat calibrate (min/max): ") == 2
+    assert stream.getvalue().count("qat calibrate (min/max): ") == 1  # all at once: only the last line
 
 
 def test_a_stage_that_ends_short_of_its_total_says_so():
@@ -161,7 +163,6 @@ def test_track_counts_items_after_the_consumer_is_done_with_them():
     for _ in track(batches, "bias_correction calibration pass", 10, stream=stream, interval=5, clock=clock):
         clock.t += 5  # the work on each batch happens between two yields
     assert [(m["done"], m["elapsed"] or m["done_in"]) for m in _lines(stream)] == [
-        ("0", "0:00:00"),
         ("4", "0:00:05"),
         ("8", "0:00:10"),
         ("10", "0:00:15"),
@@ -209,11 +210,19 @@ def test_evaluation_lines_show_the_running_esa(capsys, monkeypatch, deg):
     pre = Preprocessing(input_width=32, input_height=20)
     predict_dataset(rotated, data, pre, batch_size=2, progress="evaluate fp32")
     lines = [LINE.match(ln) for ln in capsys.readouterr().err.splitlines()]
-    assert all(lines) and [m["done"] for m in lines] == ["0", "2", "4", "6"]
-    assert lines[0]["stats"] == "" and lines[1]["eta"] is not None and lines[-1]["done_in"]
-    for m in lines[1:]:
+    assert all(lines) and [m["done"] for m in lines] == ["2", "4", "6"]
+    assert lines[0]["eta"] is not None and lines[-1]["done_in"]
+    for m in lines:
         ((key, value),) = re.findall(r", ([a-z_]+) ([-+0-9.e]+)", m["stats"])
         assert key == "esa" and float(value) == pytest.approx(np.radians(deg), abs=1e-3)
+
+
+def test_a_stage_that_fails_before_any_work_prints_nothing():
+    """A command that refuses its first image prints its one error line alone: no progress line before it."""
+    stream = io.StringIO()
+    with pytest.raises(UserError), Progress("evaluate", 4, stream=stream, interval=0):
+        raise UserError("img0.png: 20000x20000 pixels")
+    assert stream.getvalue() == ""
 
 
 def test_say_announces_a_step_that_cannot_count_its_work(monkeypatch):

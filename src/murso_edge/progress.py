@@ -9,7 +9,8 @@ a line on stderr of the form::
     qat: 320/4800 images (7 %), loss_ori 2.131, loss_pos 0.0412, elapsed 0:00:16, ETA 0:03:44
     qat: 4800/4800 images (100 %), loss_ori 1.982, loss_pos 0.0391, done in 0:04:02
 
-a first line when the stage starts, then at most one line every ``MURSO_EDGE_PROGRESS_INTERVAL`` seconds
+a first line when the first unit of work is done (not before: a command that refuses its first image prints its
+one error line alone), then at most one line every ``MURSO_EDGE_PROGRESS_INTERVAL`` seconds
 (default 15; 0 prints on every update), and a last line when it ends (``stopped after`` instead of ``done in``
 when it ends short of its total: an error, or a stage that needed fewer). The ETA assumes the rate so far holds.
 Follower ranks of a torchrun job (``RANK`` > 0) print nothing: rank 0 speaks for the job.
@@ -100,13 +101,18 @@ class Progress:
             )
         else:
             self.interval = interval if interval is not None else interval_s()
-            self._line(final=False)
-            self._last_line = self.t0
+            self._last_line = -math.inf  # the first update prints at once
+        self._printed = False
 
     def __enter__(self) -> Progress:
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is not None and not self._printed:
+            self.closed = True  # failed before any work was done: the error line stands alone
+            if self._bar is not None:
+                self._bar.close()
+            return
         self.close()
 
     def update(self, n: int = 1, stats: Stats | None = None) -> None:
@@ -174,6 +180,7 @@ class Progress:
         return ", ".join(parts)
 
     def _line(self, final: bool) -> None:
+        self._printed = True
         print(self.line(final), file=self.stream, flush=True)
 
 
