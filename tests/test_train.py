@@ -114,7 +114,7 @@ def test_fit_lowers_the_loss_on_a_fixed_batch():
     from murso_edge.data.synthetic import SyntheticDataset
     from murso_edge.model import MobileURSONet
     from murso_edge.model.checkpoint import Preprocessing
-    from murso_edge.train.engine import FreezeBatchNorm, fit, make_optimizer
+    from murso_edge.train.engine import FitRun, FreezeBatchNorm, fit, make_optimizer
     from murso_edge.train.losses import orientation_loss_bins, position_loss
 
     torch.manual_seed(0)
@@ -143,8 +143,8 @@ def test_fit_lowers_the_loss_on_a_fixed_batch():
 
     before = loss()
     opt = make_optimizer(model, "adamw", 1e-3)
-    state = fit(model, Repeat(), opt, lambda _: 1e-3, head=model.config, total_images=40, batch_size=4,
-                callbacks=[FreezeBatchNorm(0)])  # fmt: skip
+    run = FitRun(head=model.config, total_images=40, batch_size=4)
+    state = fit(model, Repeat(), opt, lambda _: 1e-3, run, callbacks=[FreezeBatchNorm(0)])
     after = loss()
     assert state.images_seen == 40 and after < 0.8 * before, (before, after)
 
