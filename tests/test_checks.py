@@ -17,10 +17,10 @@ import torch
 import yaml
 from typer.testing import CliRunner
 
+from murso_edge.board import runtime as board
+from murso_edge.board.runtime import ImageHeaderError, check_image_size, image_size
 from murso_edge.cli.main import app
-from murso_edge.data import image_header
 from murso_edge.data.geometry import Camera
-from murso_edge.data.image_header import ImageHeaderError, check_image_size, image_size
 from murso_edge.data.speed import SpeedDataset, write_speed_folder
 from murso_edge.data.synthetic import SyntheticDataset
 from murso_edge.errors import BadDataError, UserError
@@ -302,7 +302,7 @@ def test_images_too_small_to_hold_the_target_are_refused(speed_root, w, h):
 
 def test_limits_are_the_documented_ones(tmp_path):
     # docs/data.md: at most 4096 x 4096 pixels, each side at least 16 (the renderer's smallest side)
-    assert image_header.MAX_IMAGE_PIXELS == 4096 * 4096 and image_header.MIN_IMAGE_SIDE == 16
+    assert board.MAX_IMAGE_PIXELS == 4096 * 4096 and board.MIN_IMAGE_SIDE == 16
     p = tmp_path / "edge.png"
     p.write_bytes(_png_header_only(4096, 4096))
     assert check_image_size(p) == (4096, 4096)
@@ -333,11 +333,13 @@ def test_malformed_headers_are_refused(tmp_path, data, match):
         image_size(p)
 
 
-def test_header_reader_is_standard_library_only():
-    # the board runtime may copy it: no murso_edge, numpy or cv2 imports
-    src = Path(image_header.__file__).read_text()
-    imports = {ln.split()[1].split(".")[0] for ln in src.splitlines() if ln.startswith(("import ", "from "))}
-    assert imports <= {"__future__", "struct", "pathlib", "typing"}
+def test_host_and_board_share_one_header_reader():
+    # one implementation: the data sets read images through the board runtime's bounds (run.py in every bundle);
+    # tests/test_export.py holds that file to numpy / onnxruntime / cv2 and the standard library
+    from murso_edge.data import speed
+
+    assert speed.check_image_size is board.check_image_size and speed.decode_image is board.decode_image
+    assert not (REPO / "src" / "murso_edge" / "data" / "image_header.py").exists()
 
 
 # -------------------------------------------------------------------------------------------- train --max-images

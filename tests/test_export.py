@@ -7,6 +7,7 @@ import os
 import stat
 import subprocess
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -737,3 +738,106 @@ def test_trusted_copy_runs_a_pil_resize_bundle_without_murso_edge(signed, tmp_pa
         a = cv2.resize(f, (pre["input_width"], pre["input_height"]), interpolation=cv2.INTER_AREA)
         area.append(np.abs(a.astype(int) - pil_resize(f, (pre["input_width"], pre["input_height"])).astype(int)).max())
     assert max(area) > 0  # the two resizes differ on these frames: the test would see the wrong one
+
+
+# ------------------------------------------------------------------------------------------------ bounded images
+
+
+def _png(width: int, height: int, rows: Iterable[bytes] | None = None) -> bytes:
+    """A PNG (8-bit grey) whose IHDR declares width x height; ``rows`` (filter byte + pixels each) are streamed
+    through zlib into the IDAT, so a real decompression bomb is built without holding its pixels; without rows a
+    tiny IDAT follows, which no decoder can expand to the declared size."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    if rows is None:
+        idat = zlib.compress(b"\x00")
+    else:
+        z = zlib.compressobj(9)
+        idat = b"".join(z.compress(r) for r in rows) + z.flush()
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def _images_with(bundle, tmp_path, name: str, data: bytes) -> Path:
+    """The 12 evaluation images and one more, sorted last, so the run has scored the others when it meets it."""
+    import shutil
+
+    imgs = tmp_path / "imgs"
+    shutil.copytree(bundle / "test" / "images" / "test", imgs)
+    (imgs / name).write_bytes(data)
+    return imgs
+
+
+def _encoded(ext: str, w: int, h: int) -> bytes:
+    import cv2
+
+    return cv2.imencode(ext, np.random.default_rng(w * h).integers(0, 256, (h, w), dtype=np.uint8))[1].tobytes()
+
+
+@pytest.mark.parametrize(
+    ("name", "data", "want"),
+    [
+        ("zz.png", _png(20000, 20000), "PNG image of 20000 x 20000 = 400000000 pixels, more than the 16777216"),
+        ("zz.png", _encoded(".png", 1, 1), "PNG image of 1 x 1 pixels, a side below the minimum of 16"),
+        ("zz.jpg", _encoded(".jpg", 200, 15), "JPEG image of 200 x 15 pixels, a side below the minimum of 16"),
+        ("zz.tif", _encoded(".tif", 64, 40), "not a readable image (not a JPEG, PNG or BMP file)"),
+    ],
+    ids=["20000x20000", "1x1", "200x15", "tiff"],
+)
+def test_board_refuses_an_image_outside_the_limits_before_decoding_it(
+    bundle, tmp_path, capsys, monkeypatch, name, data, want
+):
+    """The toolkit's limits (docs/data.md), on the board: the run stops at the image, names it, writes nothing, and
+    the decoder never sees it (the others in the folder were decoded before it)."""
+    import cv2
+
+    imgs = _images_with(bundle, tmp_path, name, data)
+    decoded = []
+    real = cv2.imdecode
+
+    def imdecode(buf, flags):
+        decoded.append(bytes(buf))
+        return real(buf, flags)
+
+    monkeypatch.setattr(cv2, "imdecode", imdecode)
+    p = _inproc(capsys, bundle / "bundle", "--images", imgs, "--out", tmp_path / "s.csv")
+    line = _one_line(p)
+    assert str(imgs / name) in line and want in line, line
+    assert len(decoded) == 12 and data not in decoded
+    assert not (tmp_path / "s.csv").exists()
+
+
+def test_board_scores_an_image_at_the_smallest_side(bundle, tmp_path, capsys):
+    imgs = _images_with(bundle, tmp_path, "zz.png", _encoded(".png", 16, 16))
+    p = _inproc(capsys, bundle / "bundle", "--images", imgs, "--out", tmp_path / "s.csv")
+    assert p.returncode == 0, p.stderr
+    assert [r.split(",")[0] for r in (tmp_path / "s.csv").read_text().splitlines()][-1] == "zz.png"
+    assert len((tmp_path / "s.csv").read_text().splitlines()) == 13
+
+
+def test_board_decompression_bomb_is_refused_without_the_memory(bundle, tmp_path):
+    """A real bomb: a 65 KB PNG that decodes to 8000 x 8000 (64 MB grey, 3.8x the pixel limit). run.py (a
+    subprocess, torch blocked) refuses it by its header: its peak memory is that of the same run without it."""
+    bomb = _png(8000, 8000, (b"\x00" * 8001 for _ in range(8000)))
+    assert len(bomb) < 100_000
+    imgs = _images_with(bundle, tmp_path, "zz_bomb.png", bomb)
+    rss = tmp_path / "rss"
+    code = (
+        "import atexit, resource, sys, runpy; sys.modules['torch'] = None; peak = resource.getrusage; "
+        f"atexit.register(lambda: open({str(rss)!r}, 'w').write(str(peak(resource.RUSAGE_SELF).ru_maxrss))); "
+        "sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')"
+    )
+    peaks, runs = {}, {}
+    for case, folder in (("bomb", imgs), ("clean", bundle / "test" / "images" / "test")):
+        run = [sys.executable, "-c", code, str(bundle / "bundle" / "run.py"), "--images", str(folder)]
+        runs[case] = subprocess.run([*run, "--out", str(tmp_path / f"{case}.csv")], capture_output=True, text=True)
+        peaks[case] = int(rss.read_text()) * 1024  # kB on Linux
+    assert runs["clean"].returncode == 0, runs["clean"].stderr
+    line = _one_line(runs["bomb"])
+    assert "zz_bomb.png: PNG image of 8000 x 8000 = 64000000 pixels" in line, line
+    assert not (tmp_path / "bomb.csv").exists() and len((tmp_path / "clean.csv").read_text().splitlines()) == 12
+    assert peaks["bomb"] - peaks["clean"] < 16 << 20, peaks  # decoding it would add 64 MB

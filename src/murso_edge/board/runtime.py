@@ -16,7 +16,9 @@ board needs no torch and no murso-edge install; it imports nothing from murso_ed
 3. with ``--trust KEY.pub``, requires a valid Ed25519 signature of that digest by the matching private key
    (``murso-edge keygen`` makes the pair, ``murso-edge export --sign-key`` or ``murso-edge sign`` signs); the board
    holds only the public key, which cannot sign. ``cryptography`` is imported only then;
-4. pre-processes each image exactly as ``preprocess.json`` says (the same function the toolkit trains with);
+4. bounds each image by its header before decoding it (JPEG, PNG or BMP, at most ``MAX_IMAGE_PIXELS``, each side
+   at least ``MIN_IMAGE_SIDE``: the toolkit's own limits, this file is where they live), then pre-processes it
+   exactly as ``preprocess.json`` says (the same function the toolkit trains with);
 5. runs the model (the verified bytes, not a second read of the file), whose graph already decodes the pose, and
    writes the Kelvins submission CSV ``filename, qw, qx, qy, qz, x, y, z``; optionally per-image wall times. An
    output never replaces a file the run reads or trusts (the key, the manifest, any bundle file, an image, this
@@ -66,11 +68,12 @@ import json
 import math
 import secrets
 import signal
+import struct
 import time
 import types
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -104,7 +107,11 @@ class BundleError(Exception):
 
 
 class ImageError(ValueError):
-    """An image file that cannot be what it claims: empty, truncated or undecodable."""
+    """An image file that cannot be what it claims (empty, truncated, undecodable) or is outside the size limits."""
+
+
+class ImageHeaderError(ImageError):
+    """The header is missing, malformed, or declares an image outside the limits (message names the file)."""
 
 
 class _Terminated(KeyboardInterrupt):
@@ -149,6 +156,119 @@ def preprocess(
     return (x - m) / s
 
 
+# ------------------------------------------------------------------------------------------------ image bounds
+#
+# A file's size says nothing about its pixels: a 389 KB PNG of one colour decodes to 20000 x 20000 (400 MB grey,
+# 1.2 GB as colour) and was scored. The decoder allocates the whole frame before it can fail, so the bound is
+# checked on the header: PNG's IHDR, JPEG's SOF segment, BMP's info header. Those three are the formats read
+# (SPEED and SPEED+ are JPEG; ``murso-edge synth`` writes JPEG or PNG); any other file is refused, because its size
+# could not be checked first. The toolkit reads its data sets through these same functions (docs/data.md):
+#
+# - at most ``MAX_IMAGE_PIXELS`` = 4096 x 4096 = 16.8 M pixels, 7.3x a 1920 x 1200 SPEED frame (50 MB decoded as
+#   colour); a SPEED+ or SPEED frame, or anything a camera of that class takes, fits.
+# - each side at least ``MIN_IMAGE_SIDE`` = 16 pixels, the smallest side the renderer draws: the 0.74 m body spans
+#   13 % of the width at SPEED's median 9 m (0.74 / 9 x 3003 px of 1920), 2 pixels of a 16-pixel side and less
+#   further out, so a smaller image (a 1 x 1 placeholder, a thumbnail) cannot show the target, and scaling it up to
+#   the network input would only score an invented pose.
+
+MAX_IMAGE_PIXELS = 4096 * 4096
+MIN_IMAGE_SIDE = 16
+FORMATS = ("JPEG", "PNG", "BMP")
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# JPEG start-of-frame markers: C0-CF except DHT (C4), JPG (C8) and DAC (CC), which share the range
+_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+# markers without a length field: TEM, RST0-7, SOI (EOI ends the scan for us)
+_STANDALONE = frozenset([0x01, *range(0xD0, 0xD9)])
+
+
+def _read(f: BinaryIO, n: int, path: Path, what: str) -> bytes:
+    data = f.read(n)
+    if len(data) != n:
+        raise ImageHeaderError(f"{path}: truncated {what}")
+    return data
+
+
+def _jpeg_size(f: BinaryIO, path: Path) -> tuple[int, int]:
+    """Walk the marker segments after SOI up to the first SOF, skipping each by its length (no pixel data read)."""
+    while True:
+        byte = _read(f, 1, path, "JPEG header (no frame header before the end of the file)")
+        if byte != b"\xff":
+            raise ImageHeaderError(f"{path}: malformed JPEG header (expected a marker, got byte {byte.hex()})")
+        marker = byte[0]
+        while marker == 0xFF:  # fill bytes before a marker
+            marker = _read(f, 1, path, "JPEG header")[0]
+        if marker in _STANDALONE:
+            continue
+        if marker in (0xD9, 0xDA):  # EOI or start of scan before any frame header
+            raise ImageHeaderError(f"{path}: malformed JPEG (no frame header before the image data)")
+        (length,) = struct.unpack(">H", _read(f, 2, path, "JPEG segment"))
+        if length < 2:
+            raise ImageHeaderError(f"{path}: malformed JPEG segment length {length}")
+        if marker in _SOF:
+            _precision, height, width = struct.unpack(">BHH", _read(f, 5, path, "JPEG frame header"))
+            if height == 0:  # the height would come later in a DNL segment: nothing decodes those here
+                raise ImageHeaderError(f"{path}: JPEG frame header without a height (DNL) is not supported")
+            return width, height
+        f.seek(length - 2, 1)
+
+
+def _header_size(f: BinaryIO, path: Path) -> tuple[str, int, int]:
+    """(format, width, height) from the start of an open file or buffer; ``path`` only names it in errors."""
+    head = f.read(26)
+    if not head:
+        raise ImageHeaderError(f"{path}: empty image file")
+    if head[:3] == b"\xff\xd8\xff":
+        f.seek(2)
+        return ("JPEG", *_jpeg_size(f, path))
+    if head[:8] == _PNG_SIGNATURE:
+        if len(head) < 24 or head[12:16] != b"IHDR":
+            raise ImageHeaderError(f"{path}: malformed PNG (no IHDR chunk first)")
+        width, height = struct.unpack(">II", head[16:24])
+        return "PNG", width, height
+    if head[:2] == b"BM" and len(head) >= 26:
+        (dib,) = struct.unpack("<I", head[14:18])
+        if dib == 12:  # BITMAPCOREHEADER: 16-bit sizes
+            width, height = struct.unpack("<HH", head[18:22])
+        elif dib >= 40:
+            width, height = struct.unpack("<ii", head[18:26])
+        else:
+            raise ImageHeaderError(f"{path}: malformed BMP (info header of {dib} bytes)")
+        return "BMP", abs(width), abs(height)  # a negative height is a top-down bitmap
+    raise ImageHeaderError(f"{path}: not a readable image (not a {', '.join(FORMATS[:-1])} or {FORMATS[-1]} file)")
+
+
+def image_size(path: Path | str) -> tuple[str, int, int]:
+    """(format, width, height) from the header of a JPEG, PNG or BMP file, reading a few hundred bytes at most
+    (plus seeks over JPEG metadata segments). Raises :class:`ImageHeaderError` for anything else."""
+    path = Path(path)
+    with path.open("rb") as f:
+        return _header_size(f, path)
+
+
+def _within_limits(fmt: str, width: int, height: int, path: Path, max_pixels: int, min_side: int) -> tuple[int, int]:
+    """(width, height) if within the limits; :class:`ImageHeaderError` naming the file and the limit if not."""
+    if width * height > max_pixels:
+        raise ImageHeaderError(
+            f"{path}: {fmt} image of {width} x {height} = {width * height} pixels, more than the {max_pixels} "
+            "an image may have (it would be decoded in full before anything could refuse it)"
+        )
+    if min(width, height) < min_side:
+        raise ImageHeaderError(
+            f"{path}: {fmt} image of {width} x {height} pixels, a side below the minimum of {min_side} "
+            "(too small to show the target)"
+        )
+    return width, height
+
+
+def check_image_size(
+    path: Path | str, max_pixels: int = MAX_IMAGE_PIXELS, min_side: int = MIN_IMAGE_SIDE
+) -> tuple[int, int]:
+    """(width, height) of the image at ``path`` if it is within the limits; :class:`ImageHeaderError` if not."""
+    path = Path(path)
+    return _within_limits(*image_size(path), path, max_pixels, min_side)
+
+
 def _check_complete(data: bytes, path: Path) -> None:
     """Refuse a truncated JPEG or PNG: decoders fill the missing rows with grey and only warn.
 
@@ -163,7 +283,9 @@ def _check_complete(data: bytes, path: Path) -> None:
 
 
 def decode_image(path: Path, grayscale: bool) -> np.ndarray:
-    """Read and decode one image file, refusing empty, truncated and undecodable ones (ImageError names the file)."""
+    """Read and decode one image file, refusing empty, truncated and undecodable ones, and one whose header is
+    outside the limits (:class:`ImageError` names the file). The header checked is that of the bytes decoded, so a
+    file replaced between the check and the read cannot slip past it."""
     import cv2
 
     path = Path(path)
@@ -174,6 +296,7 @@ def decode_image(path: Path, grayscale: bool) -> np.ndarray:
         raise ImageError(f"{path}: {size} bytes, more than the {MAX_IMAGE_BYTES} an image may have here")
     data = path.read_bytes()
     _check_complete(data, path)
+    _within_limits(*_header_size(io.BytesIO(data), path), path, MAX_IMAGE_PIXELS, MIN_IMAGE_SIDE)  # before decoding
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
     if img is None or img.size == 0:
         raise ImageError(f"{path}: not a readable image (the decoder could not read it)")

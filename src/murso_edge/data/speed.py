@@ -4,7 +4,7 @@ Labels are user input: every entry is validated when the split is opened, so a m
 non-finite (NaN/Inf) pose, a file name that is absolute or climbs out of the split's image folder, a duplicate or
 a missing image file, or one image listed twice under two spellings, is reported once, as one line naming the file
 and the entry, before any work starts. Images are checked when read: one whose header declares more pixels than
-``image_header.MAX_IMAGE_PIXELS`` or a side under ``MIN_IMAGE_SIDE`` is refused before it is decoded; an empty,
+``board.runtime.MAX_IMAGE_PIXELS`` or a side under ``MIN_IMAGE_SIDE`` is refused before it is decoded; an empty,
 truncated (JPEG without its end marker, PNG without IEND) or undecodable file is refused with its path.
 """
 
@@ -24,10 +24,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from murso_edge.board.runtime import ImageError, decode_image
+from murso_edge.board.runtime import ImageError, ImageHeaderError, check_image_size, decode_image
 from murso_edge.data.base import PoseSample
 from murso_edge.data.geometry import Camera
-from murso_edge.data.image_header import ImageHeaderError, check_image_size
 from murso_edge.errors import BadDataError, UserError
 from murso_edge.io import atomic_write, current_version, guard_output_file, note_input, staged_dir
 
