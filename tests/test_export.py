@@ -819,6 +819,7 @@ def test_board_scores_an_image_at_the_smallest_side(bundle, tmp_path, capsys):
     assert len((tmp_path / "s.csv").read_text().splitlines()) == 13
 
 
+@pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="peak memory read from Linux's /proc")
 def test_board_decompression_bomb_is_refused_without_the_memory(bundle, tmp_path):
     """A real bomb: a 65 KB PNG that decodes to 8000 x 8000 (64 MB grey, 3.8x the pixel limit). run.py (a
     subprocess, torch blocked) refuses it by its header: its peak memory is that of the same run without it."""
@@ -826,16 +827,18 @@ def test_board_decompression_bomb_is_refused_without_the_memory(bundle, tmp_path
     assert len(bomb) < 100_000
     imgs = _images_with(bundle, tmp_path, "zz_bomb.png", bomb)
     rss = tmp_path / "rss"
+    # VmHWM, this process's peak resident memory (ru_maxrss would carry pytest's own peak over fork and exec)
+    hwm = "[ln for ln in open('/proc/self/status') if ln.startswith('VmHWM')][0].split()[1]"
     code = (
-        "import atexit, resource, sys, runpy; sys.modules['torch'] = None; peak = resource.getrusage; "
-        f"atexit.register(lambda: open({str(rss)!r}, 'w').write(str(peak(resource.RUSAGE_SELF).ru_maxrss))); "
+        "import atexit, sys, runpy; sys.modules['torch'] = None; "
+        f"atexit.register(lambda: open({str(rss)!r}, 'w').write({hwm})); "
         "sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')"
     )
     peaks, runs = {}, {}
     for case, folder in (("bomb", imgs), ("clean", bundle / "test" / "images" / "test")):
         run = [sys.executable, "-c", code, str(bundle / "bundle" / "run.py"), "--images", str(folder)]
         runs[case] = subprocess.run([*run, "--out", str(tmp_path / f"{case}.csv")], capture_output=True, text=True)
-        peaks[case] = int(rss.read_text()) * 1024  # kB on Linux
+        peaks[case] = int(rss.read_text()) * 1024  # kB
     assert runs["clean"].returncode == 0, runs["clean"].stderr
     line = _one_line(runs["bomb"])
     assert "zz_bomb.png: PNG image of 8000 x 8000 = 64000000 pixels" in line, line
