@@ -821,7 +821,7 @@ def test_board_scores_an_image_at_the_smallest_side(bundle, tmp_path, capsys):
 
 @pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="peak memory read from Linux's /proc")
 def test_board_decompression_bomb_is_refused_without_the_memory(bundle, tmp_path):
-    """A real bomb: a 65 KB PNG that decodes to 8000 x 8000 (64 MB grey, 3.8x the pixel limit). run.py (a
+    """A real bomb: a 62 KB PNG that decodes to 8000 x 8000 (64 MB grey, 3.8x the pixel limit). run.py (a
     subprocess, torch blocked) refuses it by its header: its peak memory is that of the same run without it."""
     bomb = _png(8000, 8000, (b"\x00" * 8001 for _ in range(8000)))
     assert len(bomb) < 100_000
