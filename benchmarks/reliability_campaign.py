@@ -7,7 +7,12 @@ Two parts:
 2. probes of commands in files this campaign does not change (checkpoint loading, recipes, the gate, export,
    release, quantize options): each is run in-process and judged here. A probe passes when it exits 2 with exactly
    one ``murso-edge: error:`` line, no traceback, and its inputs unchanged; otherwise its row says
-   ``pending: <file>``, the file whose owner must fix it.
+   ``pending: <file>``, the file whose owner must fix it. The probes of issue 23 items 2-3 (``check``, and
+   ``board`` for ``python run.py`` in a subprocess without murso_edge on its path, as on a board) also require
+   the error line to name the file and the field, and that nothing listed as ``absent`` was written.
+
+The totals line counts cases by kind (``KINDS``: outputs, error path, data, bundles, signed code, values checked
+for sense, probes of other commands).
 
 Usage: ``python benchmarks/reliability_campaign.py [--out docs/reliability.md]`` (about two minutes on 2 cores).
 """
