@@ -393,8 +393,9 @@ def board(case: str, owner: str, argv: list, protect: list[Path], names=(), abse
     """``python run.py ...`` in a subprocess, as on a board: exit ``want``, one ``run.py: error:`` line on stderr
     naming ``names``, no traceback, ``absent`` not written, ``protect`` unchanged."""
     before = _digest(protect)
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # a board has no murso_edge on its path
-    p = subprocess.run([sys.executable, *map(str, argv)], capture_output=True, text=True, cwd=cwd, env=env)
+    p = subprocess.run(
+        [sys.executable, "-S", *map(str, argv)], capture_output=True, text=True, cwd=cwd, env=_board_env()
+    )
     text = p.stderr if want == 2 else p.stderr + p.stdout
     row = _judge(
         case, owner, p.returncode, p.stderr, False, "run.py: error: ", names, absent, _digest(protect) == before, want
@@ -404,6 +405,15 @@ def board(case: str, owner: str, argv: list, protect: list[Path], names=(), abse
     elif "Traceback" in text:
         row.message = "traceback"
     return row
+
+
+def _board_env() -> dict[str, str]:
+    """A board's Python: numpy, onnxruntime, opencv and cryptography, no murso_edge. With ``-S`` the venv's
+    ``.pth`` files (the editable install of murso_edge) are not read; ``PYTHONPATH`` names the site folder alone."""
+    import numpy as np
+
+    site = str(Path(np.__file__).resolve().parents[1])
+    return {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"PYTHONPATH": site}
 
 
 def signed_code_probes(d: Path, out: Path) -> list[Row]:
@@ -581,6 +591,44 @@ def signed_code_probes(d: Path, out: Path) -> list[Row]:
             names=["none.pub"],
         )
     )
+    # the trusted copy runs a signed bundle that needs pil_resize.py where murso_edge cannot be imported
+    from murso_edge.board.runtime import seal_manifest
+    from murso_edge.data.pil_resize import pil_resize
+
+    gone = subprocess.run(
+        [sys.executable, "-S", "-c", "import importlib.util as u; print(u.find_spec('murso_edge') is None)"],
+        capture_output=True, text=True, env=_board_env(), cwd=d,
+    ).stdout.strip() == "True"  # fmt: skip
+    pil = d / "pil"
+    shutil.copytree(signed, pil)
+    pre = json.loads((pil / "preprocess.json").read_text())
+    (pil / "preprocess.json").write_text(json.dumps({**pre, "resize_method": "pil_bilinear"}))
+    shutil.copyfile(Path(pil_resize.__code__.co_filename), pil / "pil_resize.py")
+    man = json.loads((pil / "manifest.json").read_text())
+    for name in ("preprocess.json", "pil_resize.py"):
+        data = (pil / name).read_bytes()
+        man["files"][name] = {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+    (pil / "manifest.json").write_text(json.dumps(seal_manifest(man)))
+    code, text, _ = _invoke(["sign", "--bundle", pil, "--key", key])
+    big = d / "big-images"
+    big.mkdir()
+    for i in range(2):  # not the input size: resized by pil_resize.py
+        cv2.imwrite(str(big / f"f{i}.png"), rng.integers(0, 256, (75, 130), dtype=np.uint8))
+    pc = d / "pil.csv"
+    row = board(
+        "a trusted copy of run.py runs a signed pil_resize.py bundle without murso_edge importable",
+        owner,
+        [trusted, "--bundle", pil, "--trust", pub, "--images", big, "--out", pc],
+        [pil, pub, big],
+        want=0,
+    )
+    n = len(pc.read_text().splitlines()) if pc.is_file() else 0
+    if code != 0 or not gone or n != 2:
+        row.status = f"pending: {owner}"
+        row.left = f"sign exit {code}, murso_edge hidden: {gone}, {n} predictions"
+    elif row.status == "ok":
+        row.left = "2 predictions (signature valid)"
+    rows.append(row)
     # a bundle of the HMAC era (signature {alg: hmac-sha256}): refused with how to re-sign it
     legacy = d / "legacy"
     shutil.copytree(signed, legacy)
