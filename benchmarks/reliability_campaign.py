@@ -928,7 +928,7 @@ def sense_probes(d: Path, model: Path) -> list[Row]:
         ("a JPEG cut after its first marker", {"data": jpeg[:4]}, [labels[1]["filename"]]),
     ):
         r = speed_case(str(len(rows)), first, **kw)
-        owner = "data/speed.py" if "listed" in case else "data/image_header.py"
+        owner = "data/speed.py" if "listed" in case else "board/runtime.py"
         rows.append(
             check(
                 f"evaluate --data: {case}",
