@@ -38,9 +38,9 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import ctypes
-import ctypes.util
 import errno
 import fcntl
+import functools
 import json
 import os
 import re
@@ -700,12 +700,23 @@ def glob_escape(name: str) -> str:
     return re.sub(r"([*?[])", r"[\1]", name)
 
 
+@functools.cache
+def _renameat2() -> Any:
+    """libc's renameat2, looked up once from the symbols already loaded into this process (``CDLL(None)``).
+
+    Not ``ctypes.util.find_library``: that runs ``ldconfig -p`` in a child process, and a child forked while the
+    output lock is held shares the lock until it execs, so a SIGKILL of this process in that instant left the lock
+    taken for the next run (seen in the SIGKILL loop)."""
+    try:
+        return ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return None
+
+
 def _renameat2_exchange(a: Path, b: Path) -> bool:
     """Atomically swap two paths (Linux renameat2 RENAME_EXCHANGE); False where the system cannot."""
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
-        fn = libc.renameat2
-    except (OSError, AttributeError):
+    fn = _renameat2()
+    if fn is None:
         return False
     at_fdcwd, rename_exchange = -100, 2
     rc = fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange)
