@@ -301,15 +301,12 @@ def test_artifact_is_what_its_scheme_claims(qat_artifact):
 
 
 @pytest.mark.slow
-def test_export_is_deterministic(tmp_path):
-    torch.manual_seed(0)
-    prepared, _ = prepare_qat_model(_tiny_model(), QatScheme(weights="per_tensor"), (H, W))
-    calibrate(prepared, _batches(1))
-    converted = convert(prepared)
-    a, b = tmp_path / "a.onnx", tmp_path / "b.onnx"
-    export_qdq(converted, _meta(), a)
-    export_qdq(converted, _meta(), b)
-    assert a.read_bytes() == b.read_bytes()
+@pytest.mark.xdist_group("qat_artifact")  # re-exports the module fixture's converted model: no second preparation
+@pytest.mark.parametrize("qat_artifact", ["per_tensor"], indirect=True)
+def test_export_is_deterministic(tmp_path, qat_artifact):
+    again = tmp_path / "again.onnx"
+    export_qdq(qat_artifact["converted"], _meta(), again)
+    assert again.read_bytes() == qat_artifact["path"].read_bytes()
 
 
 def _ptq_model(tmp_path, per_channel: bool, keep_float: list[str]):
