@@ -203,3 +203,15 @@ def test_gate_exit_2_when_it_cannot_evaluate(int8_report, tmp_path):
     assert r.exit_code == 2 and "sha256" in r.output
     r = _gate(int8_report, "--set", "defaults.param_bytes_max=l3")
     assert r.exit_code == 2
+
+
+def test_gate_outside_the_project_uses_the_shipped_default_budget(int8_report, tmp_path, monkeypatch):
+    """Run from a folder without recipes/ (a CI job elsewhere), the gate uses the shipped default budget (it used to
+    fail on the relative default path): the same limits as from the project root."""
+    monkeypatch.chdir(tmp_path)
+    r = _gate(int8_report.resolve(), "--set", "defaults.esa_rel_max=100", "--set", "defaults.esa_abs_max=100",
+              "--out-dir", str(tmp_path / "g"))  # fmt: skip
+    assert r.exit_code == 0, r.output
+    g = json.loads((tmp_path / "g" / "gate.json").read_text())
+    pb = next(c for c in g["checks"] if c["id"] == "param_bytes")
+    assert pb["limit"] == 2 * 1024**3 * 0.25  # zu3eg: a quarter of its 2 GiB, the shipped default's model_memory

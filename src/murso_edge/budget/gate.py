@@ -202,6 +202,15 @@ def evaluate_gate(
     }
 
 
+def default_budget_path() -> Path:
+    """``recipes/budgets/default.yaml`` of the current project if it has one, else the shipped default: a gate run
+    from another folder (a CI job's checkout of the flight software) must not fail on a relative default path."""
+    from murso_edge.budget.targets import TARGETS_DIR
+
+    here = Path("recipes") / "budgets" / "default.yaml"
+    return here if here.is_file() else TARGETS_DIR.parent / "budgets" / "default.yaml"
+
+
 def load_budget(path: Path, overrides: list[str], also_known: tuple[str, ...] | list[str] = ()) -> Budget:
     """The budget at ``path``; a ``targets:`` key that names no known profile is refused, since its limits would
     never apply (a ``zu3egg`` typo let a failing model pass on the defaults). Known: the profiles found by name

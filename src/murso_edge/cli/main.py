@@ -412,14 +412,22 @@ def gate(
     verify: bool = typer.Option(
         False, "--verify", help="Re-measure the candidate's and the baseline's ESA on the report's data first."
     ),
-    budget: Path = typer.Option(Path("recipes/budgets/default.yaml"), "--budget", help="Budget YAML."),
+    budget: Path | None = typer.Option(
+        None, "--budget", help="Budget YAML (default: recipes/budgets/default.yaml here, else the shipped one)."
+    ),
     set_: list[str] = typer.Option([], "--set", help="Override a budget field, e.g. defaults.latency_ms_max=50."),
     out_dir: Path | None = typer.Option(
         None, "--out-dir", help="Where gate.json, gate.md, junit.xml go (default: <report folder>/gate-<target>)."
     ),
 ) -> None:
     """Check ESA degradation, memory and estimated latency against a budget: exit 0 pass, 1 exceeded, 2 error."""
-    from murso_edge.budget.gate import evaluate_gate, gate_markdown, load_budget, write_gate_outputs
+    from murso_edge.budget.gate import (
+        default_budget_path,
+        evaluate_gate,
+        gate_markdown,
+        load_budget,
+        write_gate_outputs,
+    )
     from murso_edge.budget.targets import load_target
     from murso_edge.io import claim_output, staged_dir
 
@@ -428,7 +436,7 @@ def gate(
         claim_output(summary_file, "GITHUB_STEP_SUMMARY", append=True)
     with _fail_closed("gate could not evaluate: ", prefix_user_errors=True):
         prof = load_target(target)
-        bud = load_budget(budget, set_, also_known=[prof.name])
+        bud = load_budget(budget or default_budget_path(), set_, also_known=[prof.name])
         g = evaluate_gate(report, prof, bud, candidate, verify)
     out = out_dir or report.parent / (
         f"gate-{prof.name}" if candidate is None else f"gate-{prof.name}-{g['candidate']}"
