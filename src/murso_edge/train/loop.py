@@ -239,12 +239,6 @@ def _init_distributed(recipe: TrainRecipe) -> tuple[int, int]:
     return join_process_group(cuda=recipe.device in ("auto", "cuda") and torch.cuda.is_available())
 
 
-def _tty() -> bool:
-    import sys
-
-    return sys.stderr.isatty()
-
-
 def _validate(model, val_data, pre, device, recipe, state: FitState, losses: dict[str, float], lr) -> dict[str, Any]:
     from murso_edge.evaluate import torch_predictor
 
