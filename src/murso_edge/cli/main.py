@@ -578,11 +578,12 @@ def export(
         t.add_row(name, f"{f['bytes']:,}", f["sha256"][:16] + "...")
     console.print(t)
     if "signature" in man:
-        console.print(
-            f"signed (ed25519, public key sha256 {man['signature']['public_key_sha256'][:16]}...), "
-            f"bundle digest {man['bundle_digest']}",
-            soft_wrap=True,
-        )
+        console.print(_signed_line(man["signature"]["public_key_sha256"], man["bundle_digest"]), soft_wrap=True)
+
+
+def _signed_line(fingerprint: str, digest: str) -> str:
+    """What export and sign say of a signed bundle: the signer's public-key name and the digest it signed."""
+    return f"signed (ed25519, public key sha256 {fingerprint[:16]}...), bundle digest {digest}"
 
 
 @app.command()
@@ -611,9 +612,7 @@ def sign(
     from murso_edge.export.signing import sign_bundle
 
     digest, fingerprint = sign_bundle(bundle, key)
-    console.print(
-        f"{bundle}: signed (ed25519, public key sha256 {fingerprint[:16]}...), bundle digest {digest}", soft_wrap=True
-    )
+    console.print(f"{bundle}: {_signed_line(fingerprint, digest)}", soft_wrap=True)
 
 
 @app.command()
