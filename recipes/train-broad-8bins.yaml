@@ -40,7 +40,10 @@ optim:
   min_lr_ratio: 0.01
   grad_clip: 5.0
 batch_size: 32
-total_images: 200000
+# Planned at 200,000 images; at 90,016 (validation ESA 0.582 on 500 broad images, falling ~0.01 per 10k) the run was
+# shortened to 140,000 so that its cosine tail fits the shared cores (resumed with this file: the cosine then
+# continues from 0.30 x lr to its 1 % floor over the last 50,000 images).
+total_images: 140000
 val_every_images: 10000
 checkpoint_every_images: 5000
 threads: 2

@@ -644,6 +644,10 @@ def release(
     n: int = typer.Option(500, "--n", help="Held-out synthetic test images to measure the card on."),
     curve: Path | None = typer.Option(None, "--curve", help="Write the learning-curve PNG here."),
     card_md: Path | None = typer.Option(None, "--card-md", help="Write the model card as Markdown here."),
+    scenes: str | None = typer.Option(
+        None, "--scenes", help="Comma-separated scene presets to measure on the card too (e.g. v1,broad,shift-dark)."
+    ),
+    n_scene: int = typer.Option(500, "--n-scene", help="Images per scene preset."),
 ) -> None:
     """Ship a trained checkpoint: weights-only model file, a measured model card (<out>.card.json), a curve."""
     from murso_edge.io import atomic_write, claim_output
@@ -651,7 +655,13 @@ def release(
 
     # --out, --curve and --card-md were claimed by cli.common; the card beside the model is an output too
     claim_output(out.with_suffix(".card.json"), f"--out's model card ({out.with_suffix('.card.json').name})")
-    card = do_release(checkpoint, out, n, curve)
+    names = [x.strip() for x in scenes.split(",") if x.strip()] if scenes else None
+    if names:
+        from murso_edge.data.scenes import load_scene
+
+        for name in names:  # an unknown preset is one line before anything is written
+            load_scene(name, "--scenes")
+    card = do_release(checkpoint, out, n, curve, names, n_scene)
     if card_md is not None:
         from murso_edge.train.release import card_markdown
 

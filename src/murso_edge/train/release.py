@@ -53,7 +53,53 @@ def plot_curve(log: list[dict[str, Any]], out: Path, title: str) -> None:
         plt.close(fig)
 
 
-def release(src: Path, out: Path, n_test: int = 500, curve: Path | None = None) -> dict[str, Any]:
+SHIFT_PREFIX = "shift-"
+
+
+def scene_figures(model: torch.nn.Module, meta: Any, names: list[str], n: int) -> dict[str, Any]:
+    """ESA +- SE of ``model`` on each scene preset (its own seed, else the test split's), and the shift summary.
+
+    Why on the card: a model is trusted on images unlike its training set only as far as it was measured there.
+    Each preset renders ``n`` images at the model's input size, as ``murso-edge evaluate --scene NAME --n N`` does.
+    The summary's G divides the mean over the ``shift-*`` presets by the in-domain ESA of the v1 test split (the
+    scene every earlier figure was measured on) and, where measured, of the broad test split.
+    """
+    import numpy as np
+
+    from murso_edge.data.geometry import Camera
+    from murso_edge.data.scenes import load_scene
+    from murso_edge.data.synthetic import SyntheticDataset
+
+    cam = Camera.speed().resized(meta.preprocessing.input_width, meta.preprocessing.input_height)
+    out: dict[str, Any] = {}
+    for name in names:
+        preset = load_scene(name, "--scenes")
+        seed = preset.seed if preset.seed is not None else SPLIT_SEEDS["test"]
+        data = SyntheticDataset(seed, n, cam, preset.scene)
+        res, _ = evaluate_predictor(torch_predictor(model), data, meta.preprocessing, 64, progress=f"evaluate {name}")
+        score = np.asarray(res["per_image"]["score"], dtype=np.float64)
+        row = {k: v for k, v in summary(res).items() if k != "by_distance"}
+        row.update(seed=seed, esa_se=float(score.std(ddof=1) / np.sqrt(len(score))))
+        out[preset.name] = row
+    shifted = [r["esa"] for k, r in out.items() if k.startswith(SHIFT_PREFIX)]
+    if shifted:
+        mean = float(np.mean(shifted))
+        summ: dict[str, Any] = {"mean_shift_esa": mean, "sets": [k for k in out if k.startswith(SHIFT_PREFIX)]}
+        for ref in ("v1", "broad"):
+            if ref in out:
+                summ[f"g_factor_vs_{ref}"] = mean / out[ref]["esa"]
+        out["shift_summary"] = summ
+    return out
+
+
+def release(
+    src: Path,
+    out: Path,
+    n_test: int = 500,
+    curve: Path | None = None,
+    scenes: list[str] | None = None,
+    n_scene: int = 500,
+) -> dict[str, Any]:
     model, meta = load_checkpoint(src)
     log = training_log(src)
     if not meta.training:
@@ -89,11 +135,39 @@ def release(src: Path, out: Path, n_test: int = 500, curve: Path | None = None) 
         "learning_curve": log,
         "command": f"murso-edge evaluate --model {out} --data synthetic --split test --n {n_test}",
     }
+    if scenes:
+        model.eval()
+        card["scenes"] = scene_figures(model, meta, scenes, n_scene)
+        card["scenes_command"] = f"murso-edge evaluate --model {out} --scene NAME --n {n_scene}"
     with atomic_write(out.with_suffix(".card.json")) as f:
         f.write(json.dumps(card, indent=2) + "\n")
     if curve is not None and log:
         plot_curve(log, curve, f"{out.stem}: validation (synthetic val split, {len(log)} points)")
     return card
+
+
+def scene_lines(card: dict[str, Any]) -> list[str]:
+    """The card's scene table: in-domain and shifted presets, ESA +- SE, and the generalisation factor G."""
+    sc = card["scenes"]
+    lines = [
+        "## Scenes: in-domain and shifted (synthetic presets, ESA +- standard error)",
+        "",
+        "| scene | seed | images | ESA | e_q mean (deg) | e_t (rel) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, r in sc.items():
+        if name == "shift_summary":
+            continue
+        lines.append(
+            f"| {name} | {r['seed']} | {r['n_images']} | {r['esa']:.4f} +- {r['esa_se']:.4f} | {r['e_q_deg']:.2f} "
+            f"| {r['e_t_rel']:.4f} |"
+        )
+    s = sc.get("shift_summary")
+    if s:
+        g = ", ".join(f"G vs {k.removeprefix('g_factor_vs_')} = {v:.2f}" for k, v in s.items() if k.startswith("g_"))
+        lines += ["", f"Mean ESA over the {len(s['sets'])} shift sets: {s['mean_shift_esa']:.4f} ({g})."]
+    lines += ["", f"Reproduce: `{card['scenes_command']}`", ""]
+    return lines
 
 
 def card_markdown(card: dict[str, Any], curve_png: str | None = None) -> str:
@@ -132,7 +206,10 @@ def card_markdown(card: dict[str, Any], curve_png: str | None = None) -> str:
     for r in te.get("by_distance", []):
         lo, hi = r["range_m"]
         lines.append(f"| {lo:g}-{hi:g} | {r['n_images']} | {r['esa']:.4f} | {r['e_q_deg']:.2f} | {r['e_t_rel']:.4f} |")
-    lines += ["", f"Reproduce: `{card['command']}`", "", "## Learning curve (validation split, seed 1)", ""]
+    lines += ["", f"Reproduce: `{card['command']}`", ""]
+    if card.get("scenes"):
+        lines += scene_lines(card)
+    lines += ["## Learning curve (validation split, seed 1)", ""]
     if curve_png:
         lines += [f"![learning curve]({curve_png})", ""]
     lines += [
