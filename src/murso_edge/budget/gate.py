@@ -21,7 +21,8 @@ from murso_edge.budget.targets import TargetProfile
 from murso_edge.config import load_config
 from murso_edge.errors import UserError
 from murso_edge.io import atomic_write
-from murso_edge.pipeline.report import load_report, select_candidate
+from murso_edge.pipeline.report import is_staged, load_report, select_candidate
+from murso_edge.pipeline.report_shift import shift_checks
 from murso_edge.precision import INT8, Precision
 
 Limit = float | int | str | None
@@ -35,6 +36,9 @@ class Limits(BaseModel):
     param_bytes_max: Limit = None
     peak_activation_bytes_max: Limit = None
     latency_ms_max: float | None = None
+    # shifted sets (report v3, eval.shift): the worst set's relative ESA degradation, the mean of E_shift / E_in
+    max_esa_rel_shift: float | None = None
+    max_g_factor: float | None = None
 
     @field_validator("*")
     @classmethod
@@ -102,8 +106,8 @@ def verify_measurement(report_path: Path, rep: dict[str, Any], cand: dict[str, A
     from murso_edge.model.checkpoint import load_checkpoint
     from murso_edge.runtime.ort import OrtPosePredictor
 
-    if rep.get("format_version") != 2:
-        raise UserError(f"{report_path}: --verify needs a format v2 report (re-run quantize)")
+    if not is_staged(rep):
+        raise UserError(f"{report_path}: --verify needs a format v2 or v3 report (re-run quantize)")
     recipe = rep.get("recipe") if isinstance(rep.get("recipe"), dict) else {}
     ev, model = recipe.get("eval", {}), recipe.get("model", {})
     if not isinstance(ev, dict) or not isinstance(model, dict) or "path" not in model:
@@ -132,7 +136,7 @@ def verify_measurement(report_path: Path, rep: dict[str, Any], cand: dict[str, A
 
 def candidate_precision(rep: dict[str, Any], path: Path, name: str) -> Precision:
     """The typed precision the report declares for candidate ``name`` (report v1: its one int8 candidate)."""
-    if rep.get("format_version") != 2:
+    if not is_staged(rep):
         return INT8
     try:
         return Precision.of_candidate(rep["candidates"][name])
@@ -186,6 +190,7 @@ def evaluate_gate(
                 "status": status,
             }
         )
+    checks += shift_checks(rep, report_path, cand["name"], limits)  # rows only where the report has shift sets
     return {
         "report": str(report_path),
         "candidate": cand["name"],
@@ -240,6 +245,8 @@ def _fmt(v: float | None, unit: str) -> str:
         return f"{100 * v:+.3f} %"
     if unit == "ms":
         return f"{v:.1f} ms"
+    if unit == "factor":
+        return f"{v:.3f}"
     return f"{v:+.5f}"
 
 

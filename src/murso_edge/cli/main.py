@@ -307,6 +307,10 @@ def _print_candidates(r: dict, name: str, output: str) -> None:
             f"{c['latency_ms']:.2f}",
         )
     console.print(t)
+    from murso_edge.pipeline.report_shift import shift_lines
+
+    for line in shift_lines(r):
+        console.print(line)
     console.print(
         f"final candidate {r['final']}: ESA degradation {100 * r['degradation']['esa_rel']:+.3f} % relative; "
         f"report: {output}/report.md"

@@ -4,7 +4,7 @@
 format_version: 2
 name: int8
 model: {path: models/reference-8bins.pt, bins: 8}
-eval: {data: synthetic, split: test, n: 500}
+eval: {data: synthetic, split: test, n: 500, shift: eval-sets/shift-synthetic.yaml}
 calibration: calibration/synthetic-256.yaml
 stages:
   - kind: fold_bn
@@ -34,6 +34,7 @@ from murso_edge.config import _format_validation, apply_overrides, read_yaml
 from murso_edge.errors import UserError
 from murso_edge.export.artifacts import FP32_CANDIDATE, artifact_filename
 from murso_edge.pipeline import registry
+from murso_edge.pipeline.shift import ShiftList
 
 RECIPE_VERSION = 2
 REFERENCE_MODEL = "models/reference-8bins.pt"
@@ -55,6 +56,8 @@ class EvalData(_Strict):
     batch_size: int = Field(32, ge=1)
     # synthetic only: render this seed instead of the split's own (test 3), for figures on images nobody chose
     seed: int | None = Field(None, ge=0)
+    # shifted sets every model is also scored on (scene presets, SPEED / SPEED+ folders): pipeline/shift.py
+    shift: ShiftList = None
 
     @model_validator(mode="after")
     def _seed_is_synthetic(self) -> EvalData:

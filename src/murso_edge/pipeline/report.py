@@ -1,4 +1,8 @@
-"""Report v2 (``report.json`` and ``report.md``): the same figures, for scripts and for people.
+"""Report v3 (``report.json`` and ``report.md``): the same figures, for scripts and for people.
+
+``format_version: 3`` is v2 plus ``shift`` and ``shift_summary``: every model's figures on the shifted sets of
+``eval.shift`` (``pipeline/report_shift.py``; ``shift`` is ``{}`` and ``shift_summary`` null without sets).
+Everything below holds for v2 and v3 alike, and readers take both (:data:`STAGED_VERSIONS`).
 
 ``format_version: 2``: ``baseline`` (the input float model), ``stages`` (after each stage: parameters, bytes, ESA
 where the stage changed the model), ``candidates`` (every artifact: precision, file, sha256, onnxruntime metrics,
@@ -27,7 +31,8 @@ from murso_edge.errors import UserError
 from murso_edge.export.artifacts import REPORT_JSON, REPORT_MD
 
 REPORT_FORMAT = "murso-edge-report"
-REPORT_VERSION = 2
+REPORT_VERSION = 3
+STAGED_VERSIONS = (2, 3)  # report formats with a stage list and candidates (v1: one int8 section)
 METRIC_KEYS = ("esa", "e_q_deg", "e_q_deg_median", "e_t_rel", "e_t_m", "n_images")
 
 
@@ -138,6 +143,9 @@ def render_markdown(r: dict[str, Any]) -> str:
                 for c in parity
             ),
         ]
+    from murso_edge.pipeline.report_shift import shift_markdown
+
+    lines += shift_markdown(r)
     d = r["degradation"]
     lines += [
         "",
@@ -185,6 +193,11 @@ def load_report(path: Path) -> dict[str, Any]:
     return rep
 
 
+def is_staged(rep: dict[str, Any]) -> bool:
+    """Whether a report has v2's layout (``baseline``, ``candidates``, ``final``): format v2 or v3."""
+    return rep.get("format_version") in STAGED_VERSIONS
+
+
 def _number(v: Any, path: Path, field: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise UserError(f"{path}: malformed report: '{field}' is not a finite number")
@@ -192,13 +205,13 @@ def _number(v: Any, path: Path, field: str) -> float:
 
 
 def select_candidate(rep: dict[str, Any], path: Path, name: str | None) -> dict[str, Any]:
-    """The candidate to gate or export: ``name``, else the report's final one (report v2); v1 reports have one,
-    ``int8``.
+    """The candidate to gate or export: ``name``, else the report's final one (report v2 and v3); v1 reports have
+    one, ``int8``.
 
     Returns ``{name, file, sha256, precision, metrics, degradation}``. The degradation is re-derived from the
     candidate's and the baseline's ESA, and a report whose stated degradation disagrees with its own figures is refused.
     """
-    if rep.get("format_version") == 2:
+    if is_staged(rep):
         cands = rep.get("candidates")
         if not isinstance(cands, dict) or not cands:
             raise UserError(f"{path}: malformed report: missing section 'candidates'")
@@ -232,7 +245,7 @@ def select_candidate(rep: dict[str, Any], path: Path, name: str | None) -> dict[
         raise UserError(f"{path}: malformed report: candidate {name!r} has no valid file name and sha256")
     derived = {"esa_rel": (esa - base_esa) / base_esa, "esa_abs": esa - base_esa}
     checks = [(where, stated)]
-    if rep.get("format_version") == 2 and name == rep.get("final") and isinstance(rep.get("degradation"), dict):
+    if is_staged(rep) and name == rep.get("final") and isinstance(rep.get("degradation"), dict):
         checks.append(("degradation", rep["degradation"]))  # the top-level copy scripts read must agree too
     for where, stated in checks:
         _agrees(path, where, stated, derived)

@@ -1,10 +1,11 @@
-"""Run a recipe v2: the stages in order, every artifact measured where it is deployed (onnxruntime), report v2.
+"""Run a recipe v2: the stages in order, every artifact measured where it is deployed (onnxruntime), report v3.
 
 The runner owns the judging: the input float model is scored once (``baseline``); after each stage that changes
 the working model the runner scores it in torch; every candidate an artifact stage writes, and the final float
 model exported as the ``fp32`` candidate, is scored in onnxruntime on the same images with the same decoding,
-and timed interleaved. Everything is written into a staging folder that replaces the output only when the whole
-run succeeded (``murso_edge.io.staged_dir``).
+and timed interleaved; the baseline and every candidate are then scored on each shifted set of ``eval.shift``
+(``pipeline/shift.py``), checked with the recipe before any stage runs. Everything is written into a staging
+folder that replaces the output only when the whole run succeeded (``murso_edge.io.staged_dir``).
 """
 
 from __future__ import annotations
@@ -42,6 +43,9 @@ from murso_edge.pipeline.preflight import check_recipe_against
 from murso_edge.pipeline.recipe import Recipe, input_paths
 from murso_edge.pipeline.registry import stage_function
 from murso_edge.pipeline.report import REPORT_FORMAT, REPORT_VERSION, degradation, metrics_of, write_reports
+from murso_edge.pipeline.report_shift import shift_section
+from murso_edge.pipeline.shift import ShiftSet, open_shift_sets, resolve_shift_sets, shift_input_paths
+from murso_edge.pipeline.shift_eval import score_many
 from murso_edge.precision import FP32
 from murso_edge.runtime.ort import OrtPosePredictor, make_session
 from murso_edge.runtime.timing import time_interleaved
@@ -63,7 +67,7 @@ def _param_bytes_fp32(model: torch.nn.Module) -> int:
 
 
 def run_recipe(recipe: Recipe, recipe_path: Path | str | None = None) -> dict[str, Any] | None:
-    """Run every stage and return report v2 (also written to ``<output>/report.json`` and ``report.md``).
+    """Run every stage and return report v3 (also written to ``<output>/report.json`` and ``report.md``).
 
     Under ``torchrun --nproc_per_node N`` rank 0 does all of that; the other ranks (which return None) follow the
     stages that change the working model or train (``StageSettings.runs_on_followers``), taking part in the
@@ -73,6 +77,7 @@ def run_recipe(recipe: Recipe, recipe_path: Path | str | None = None) -> dict[st
     torch.manual_seed(recipe.seed)
     np.random.seed(recipe.seed)
     cal_set = load_calibration(recipe.calibration) if recipe.calibration else None
+    shift_sets = resolve_shift_sets(recipe, recipe_path)  # includes, presets, names: before the model loads
     model, meta = load_checkpoint(recipe.model.path, recipe.model.bins)
     check_recipe_against(recipe, model, recipe_path)  # fail before hours of work, not at the stage
     eval_data = open_dataset(recipe.eval.data, recipe.eval.split, meta, recipe.eval.n, recipe.eval.seed)
@@ -80,8 +85,10 @@ def run_recipe(recipe: Recipe, recipe_path: Path | str | None = None) -> dict[st
     if rank != 0:
         _follow(recipe, model, meta, eval_data, cal_data, rank, size)
         return None
-    with staged_dir(recipe.output, inputs=input_paths(recipe, recipe_path), kind="quantize") as stage:
-        report = _run_in(stage, recipe, model, meta, eval_data, cal_data, size)
+    shift_data = open_shift_sets(shift_sets, meta)  # SPEED folders and their labels, before any stage runs
+    inputs = [*input_paths(recipe, recipe_path), *shift_input_paths(shift_sets, recipe)]
+    with staged_dir(recipe.output, inputs=inputs, kind="quantize") as stage:
+        report = _run_in(stage, recipe, model, meta, eval_data, cal_data, size, shift_data)
         write_reports(stage, report)
     return report
 
@@ -114,7 +121,14 @@ def _follow(recipe: Recipe, model: MobileURSONet, meta, eval_data, cal_data, ran
 
 
 def _run_in(
-    stage: Path, recipe: Recipe, model: MobileURSONet, meta, eval_data, cal_data, size: int = 1
+    stage: Path,
+    recipe: Recipe,
+    model: MobileURSONet,
+    meta,
+    eval_data,
+    cal_data,
+    size: int = 1,
+    shift_data: list[tuple[ShiftSet, Any]] | None = None,
 ) -> dict[str, Any]:
     pre, bs = meta.preprocessing, recipe.eval.batch_size
 
@@ -213,6 +227,15 @@ def _run_in(
         cand_report[c.name] = entry
     v1_int8 = _v1_int8_candidate([c for c, _ in all_cands])
     report = _assemble(recipe, meta, model, eval_data, cal_data, baseline, stages, cand_report, final, timings, v1_int8)
+    results = []
+    base_key = "(baseline)"  # no candidate is named so (candidate names are file-name characters)
+    predictors = {c.name: OrtPosePredictor(c.path) for c, _ in all_cands} if shift_data else {}
+    predictors = {base_key: torch_predictor(model), **predictors}
+    for s, data in shift_data or []:  # one pass per set: each image rendered once for every model
+        res = score_many(predictors, data, pre, bs, progress=f"shift {s.name} ({len(predictors)} models)")
+        results.append((s, res.pop(base_key), res))
+    in_domain = {c.name: (cand_report[c.name]["metrics"]["esa"], scores.get(str(c.path))) for c, _ in all_cands}
+    report["shift"], report["shift_summary"] = shift_section(results, in_domain, (baseline["esa"], base_scores))
     if saved is not None:
         report["saved_model"] = {"file": saved.name, **file_record(saved), "params": count_parameters(working)}
     return report
