@@ -10,6 +10,9 @@ eval:
   data: synthetic          # or a SPEED root folder
   split: test              # seed 3: never used in training or validation
   n: 500
+  # and the four shifted sets (docs/robustness.md): 100 images each here, to keep `make demo` quick (the QAT and
+  # pruning recipes score the file's 500)
+  shift: [{include: eval-sets/shift-synthetic.yaml, n: 100}]
 calibration: calibration/synthetic-256.yaml
 stages:
   - kind: fold_bn

@@ -5,7 +5,11 @@ format_version: 2
 name: prune-16bins-16x
 seed: 0
 model: {path: models/reference-16bins.pt, bins: 16}
-eval: {data: synthetic, split: test, n: 500}
+eval:
+  data: synthetic
+  split: test
+  n: 500
+  shift: [{include: eval-sets/shift-synthetic.yaml}]   # the four shifted sets, 500 images each (docs/robustness.md)
 calibration: calibration/synthetic-2048.yaml
 stages:
   - kind: prune_bins

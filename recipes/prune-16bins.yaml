@@ -6,7 +6,11 @@ format_version: 2
 name: prune-16bins
 seed: 0
 model: {path: models/reference-16bins.pt, bins: 16}
-eval: {data: synthetic, split: test, n: 500}
+eval:
+  data: synthetic
+  split: test
+  n: 500
+  shift: [{include: eval-sets/shift-synthetic.yaml}]   # the four shifted sets, 500 images each (docs/robustness.md)
 calibration: calibration/synthetic-256.yaml
 stages:
   - kind: prune_bins          # the 916 redundant Euler triples of the 4,096 bins

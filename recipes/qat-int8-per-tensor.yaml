@@ -8,7 +8,11 @@ format_version: 2
 name: qat-int8-per-tensor
 seed: 0
 model: {path: models/reference-8bins.pt, bins: 8}
-eval: {data: synthetic, split: test, n: 8000}   # 2000 cannot tell 1 % from 0 % (docs/qat.md)
+eval:
+  data: synthetic
+  split: test
+  n: 8000   # 2000 cannot tell 1 % from 0 % (docs/qat.md)
+  shift: [{include: eval-sets/shift-synthetic.yaml}]   # the four shifted sets, 500 images each (docs/robustness.md)
 calibration: calibration/synthetic-256.yaml
 stages:
   - kind: fold_bn
