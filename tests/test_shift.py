@@ -156,7 +156,7 @@ def test_resolve_refuses_unknown_preset_duplicates_and_training_seeds(tmp_path):
         resolve([{"name": "a", "scene": "shift-dark"}, {"include": str(inc)}])
     # an eval-set file's own bad field is named in that file
     inc.write_text(yaml.safe_dump({"sets": [{"name": "a", "scene": "shift-glare", "n": 0}]}))
-    with pytest.raises(UserError, match=r"sets.yaml: field 'sets.0.n': n 0: a shift set of 0 images"):
+    with pytest.raises(UserError, match=r"sets.yaml: field 'sets.0.n': a shift set of 0 images"):
         resolve([{"include": str(inc)}])
     # the shorthand and the include's n
     inc.write_text(yaml.safe_dump({"sets": [{"name": "a", "scene": "shift-glare", "n": 40}]}))
@@ -260,8 +260,9 @@ def test_quantize_scores_every_model_on_every_shift_set(tmp_path, tiny_checkpoin
     cal = tmp_path / "cal.yaml"
     cal.write_text(yaml.safe_dump({"kind": "synthetic", "split": "calib", "n": 4}))
     shift = [{"name": "dark", "scene": "shift-dark", "n": 5}, {"name": "folder", "speed": str(speed), "split": "train"}]
+    stages = [{"kind": "fold_bn"}, {"kind": "ptq", "name": "int8"}]
     p = _recipe(tmp_path, shift, model={"path": str(tiny_checkpoint)}, calibration=str(cal), output=str(tmp_path / "o"),
-                latency={"runs": 30, "warmup": 0}, stages=[{"kind": "fold_bn"}, {"kind": "ptq", "name": "int8"}])  # fmt: skip
+                latency={"runs": 30, "warmup": 0}, stages=stages)  # fmt: skip
     r = runner.invoke(app, ["quantize", "--recipe", str(p)])
     assert r.exit_code == 0, r.output
     assert "shifted sets (dark, folder)" in r.output
@@ -337,9 +338,10 @@ def test_gate_refuses_a_candidate_over_the_shift_budget(shifted_report, tmp_path
     assert "glare" in r.output and "FAIL" in r.output
     md = (tmp_path / "g1" / "gate.md").read_text()
     assert "| worst shifted set's relative ESA degradation (glare, of 2 sets) | FAIL | +20.000 % | +10.000 % |" in md
-    assert '<testcase classname="murso_edge.gate.zu3eg" name="esa_degradation_rel_shift">' in (
-        tmp_path / "g1" / "junit.xml"
-    ).read_text()
+    assert (
+        '<testcase classname="murso_edge.gate.zu3eg" name="esa_degradation_rel_shift">'
+        in (tmp_path / "g1" / "junit.xml").read_text()
+    )
     # within both budgets: passes; G over its budget: fails on that row alone
     r = _gate(report, *ROOM, "--set", "defaults.max_esa_rel_shift=0.25", "--set", f"defaults.max_g_factor={g + 0.01}",
               "--out-dir", str(tmp_path / "g2"))  # fmt: skip

@@ -64,7 +64,7 @@ class ShiftEntry(BaseModel):
     @classmethod
     def _some_images(cls, v: int | None) -> int | None:
         if v is not None and v < 1:
-            raise ValueError(f"n {v}: a shift set of {v} images scores nothing; give n >= 1 (or leave it out)")
+            raise ValueError(f"a shift set of {v} images scores nothing; give n >= 1 (or leave it out)")
         return v
 
     @field_validator("seed")
@@ -79,8 +79,8 @@ class ShiftEntry(BaseModel):
     def _plain_name(cls, v: str | None) -> str | None:
         if v is not None and not NAME_RE.match(v):
             raise ValueError(
-                f"name {v!r}: a shift set's name is a key of report.json and a column of report.md: letters, "
-                "digits, '-' and '_', starting with a letter or digit, at most 64 characters"
+                "a shift set's name is a key of report.json and a column of report.md: letters, digits, '-' and "
+                "'_', starting with a letter or digit, at most 64 characters"
             )
         return v
 
