@@ -119,7 +119,8 @@ def stages_run(pinned_ckpt, tmp_path_factory):
 
 def test_report_v2_structure_and_figures(stages_run):
     _, out, rep = stages_run
-    assert rep["format_version"] == 2 and rep["final"] == "int8_pt"
+    assert rep["format_version"] == 3 and rep["final"] == "int8_pt"  # v3: v2 plus shift (none here)
+    assert rep["shift"] == {} and rep["shift_summary"] is None
     assert [s["kind"] for s in rep["stages"]] == ["fold_bn", "bias_correction", "ptq", "ptq"]
     # transform stages are scored, artifact stages leave the model unchanged
     assert rep["stages"][0]["metrics"] is not None and rep["stages"][2]["metrics"] is None

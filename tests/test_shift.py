@@ -253,6 +253,7 @@ def test_quantize_refuses_bad_shift_sets_before_any_work(tmp_path, tiny_checkpoi
 # ------------------------------------------------------------------------------------------------ end to end
 
 
+@pytest.mark.slow  # quantize end to end, and six evaluations to check it against
 def test_quantize_scores_every_model_on_every_shift_set(tmp_path, tiny_checkpoint):
     """A scene set and a SPEED folder set: report v3's keys; the figures are what ``murso-edge evaluate`` gives each
     artifact and the float model on those images; the degradation and G follow from them; report.md shows them."""
