@@ -82,10 +82,12 @@ def run_recipe(recipe: Recipe, recipe_path: Path | str | None = None) -> dict[st
     check_recipe_against(recipe, model, recipe_path)  # fail before hours of work, not at the stage
     eval_data = open_dataset(recipe.eval.data, recipe.eval.split, meta, recipe.eval.n, recipe.eval.seed)
     cal_data = cal_set.dataset(meta) if cal_set is not None else None
+    # SPEED folders and their labels, before any stage runs; on every rank, so that a bad set stops all of them
+    # before training starts (rank 0 alone failing would leave the others waiting in DistributedDataParallel)
+    shift_data = open_shift_sets(shift_sets, meta)
     if rank != 0:
         _follow(recipe, model, meta, eval_data, cal_data, rank, size)
         return None
-    shift_data = open_shift_sets(shift_sets, meta)  # SPEED folders and their labels, before any stage runs
     inputs = [*input_paths(recipe, recipe_path), *shift_input_paths(shift_sets, recipe)]
     with staged_dir(recipe.output, inputs=inputs, kind="quantize") as stage:
         report = _run_in(stage, recipe, model, meta, eval_data, cal_data, size, shift_data)
