@@ -128,8 +128,8 @@ def _pm(v: float, se: float | None, fmt: str = ".4f") -> str:
 
 
 def _pct(d: dict[str, Any]) -> str:
-    se = d.get("esa_rel_se")
-    return f"{100 * d['esa_rel']:+.2f} %" + (f" +/- {100 * se:.2f}" if isinstance(se, float) else "")
+    se, v = d.get("esa_rel_se"), 100 * d["esa_rel"]
+    return f"{v if round(v, 2) != 0 else 0.0:+.2f} %" + (f" +/- {100 * se:.2f}" if isinstance(se, float) else "")
 
 
 def _source(s: dict[str, Any]) -> str:
