@@ -150,7 +150,7 @@ def test_gate_passes_and_writes_outputs(int8_report, tmp_path):
     pb = next(c for c in g["checks"] if c["id"] == "param_bytes")
     assert pb["limit"] == 2 * 1024**3 * 0.25 and pb["margin"] == pb["limit"] - pb["value"]
     junit = (tmp_path / "g" / "junit.xml").read_text()
-    assert junit.count("<testcase") == 5 and 'failures="0"' in junit
+    assert junit.count("<testcase") == 6 and 'failures="0"' in junit
     md = (tmp_path / "g" / "gate.md").read_text()
     assert "PASSED" in md
     assert rep["degradation"]["esa_rel"] == g["checks"][0]["value"]

@@ -14,4 +14,11 @@ throughput:
   int8_gmacs: 3.632
   reference_clock_mhz: 1200
   calibration: "fp32: MobileNet-v2 (300 M MACs at 224x224) runs in 132 ms on a Cortex-A53 with TVM (Mobile-URSONet paper, Table II; Ultra96 ZU3EG at 1.2 GHz): 300e6 / 0.132 s = 2.27 GMAC/s. int8: ASSUMED 1.6x fp32 (ARMv8.0 NEON without sdot); not measured on a board."
+# What deploys it (murso_edge/deploy_targets.py): onnxruntime's aarch64 wheel and bundle/run.py by default; ncnn
+# and the static murso-run executable where the root filesystem has no Python (export --backend ncnn --arch aarch64).
+deploy:
+  backend: onnxruntime
+  arch: aarch64
+  alternatives:
+    - {backend: ncnn, arch: aarch64}
 sources: "Cores, L2 (A53: 1 MB) and OCM (256 KB) from ../shared/reference/targets.md; clocks and DDR sizes are vendor-table values recalled there, not re-read: override them in your own profile."

@@ -14,4 +14,10 @@ throughput:
   int8_gmacs: 1.808
   reference_clock_mhz: 650
   calibration: "fp32: MobileNet-v2 (300 M MACs at 224x224) runs in 265 ms on a Cortex-A9 with TVM (Mobile-URSONet paper, Table II, after Moreau et al. 2019, PYNQ-Z1 at 650 MHz): 300e6 / 0.265 s = 1.13 GMAC/s. int8: ASSUMED 1.6x fp32 (NEON 16-bit multiply-accumulate on int8 data, no dot-product instruction); not measured on a board."
+# What deploys it (murso_edge/deploy_targets.py): no onnxruntime build exists for 32-bit ARM, so ncnn's int8 armv7
+# NEON kernels, in the static murso-run executable (docs/deploy.md, section 3). ncnn's int8 layers take symmetric
+# int8 activations: the candidate must be quantized with activations: {dtype: int8, symmetric: true}.
+deploy:
+  backend: ncnn
+  arch: armv7
 sources: "Cores, L2 (A53: 1 MB) and OCM (256 KB) from ../shared/reference/targets.md; clocks and DDR sizes are vendor-table values recalled there, not re-read: override them in your own profile."

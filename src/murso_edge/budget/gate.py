@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, field_validator
 from murso_edge.budget.graph import analyse
 from murso_edge.budget.targets import TargetProfile
 from murso_edge.config import load_config
+from murso_edge.deploy_targets import activation_format, deploy_verdict
 from murso_edge.errors import UserError
 from murso_edge.io import atomic_write
 from murso_edge.pipeline.report import load_report, select_candidate
@@ -157,6 +158,11 @@ def evaluate_gate(
             f"{report_path}: field 'candidates.{cand['name']}.precision': the report says {precision.name} but "
             f"{art.name} {'quantizes' if graph.quantized else 'does not quantize'} its activations (edited report?)"
         )
+    try:
+        acts = activation_format(art)
+    except ValueError as exc:
+        raise UserError(f"{art}: {exc}") from None
+    deploy = deploy_verdict(target.name, target.deploy, precision, acts)
     measured = {
         "esa_degradation_rel": cand["degradation"]["esa_rel"],
         "esa_degradation_abs": cand["degradation"]["esa_abs"],
@@ -195,7 +201,8 @@ def evaluate_gate(
         "artifact": str(art),
         "target": target.name,
         "target_description": target.description,
-        "passed": all(c["status"] != "fail" for c in checks),
+        "passed": all(c["status"] != "fail" for c in checks) and deploy["status"] == "pass",
+        "deploy": deploy,
         "checks": checks,
         "graph": {"macs": graph.macs, "params": graph.params, "precision": precision.label},
         "note": "latency is an estimate from the target profile's calibrated MAC rate, not a board measurement",
@@ -257,15 +264,34 @@ def gate_rows(g: dict[str, Any]) -> list[tuple[str, str, str, str, str]]:
     ]  # fmt: skip
 
 
+def _deploy_label(g: dict[str, Any]) -> str:
+    d = g.get("deploy") or {}
+    return f"{d['backend']}/{d['arch']}" if d.get("backend") else "no backend"
+
+
 def gate_title(g: dict[str, Any]) -> str:
     return (
-        f"gate on {g['target']}, candidate {g['candidate']} ({g['precision']}): {'PASSED' if g['passed'] else 'FAILED'}"
+        f"gate on {g['target']} ({_deploy_label(g)}), candidate {g['candidate']} ({g['precision']}): "
+        f"{'PASSED' if g['passed'] else 'FAILED'}"
     )
+
+
+def deploy_line(g: dict[str, Any]) -> str:
+    """One line: which backend deploys the target, or why none can (then the gate fails)."""
+    d = g["deploy"]
+    if d["status"] == "fail":
+        return f"no backend deploys {g['target']} for candidate {g['candidate']}: {d['reason']}"
+    line = f"deployed on {g['target']} by {d['backend']} ({d['arch']}): {d['runs_on_board']}"
+    alts = [f"{a['backend']}/{a['arch']}" + ("" if a["status"] == "pass" else " (cannot: " + a["reason"] + ")")
+            for a in d["alternatives"]]  # fmt: skip
+    return line + (f"; alternatives: {', '.join(alts)}" if alts else "")
 
 
 def gate_markdown(g: dict[str, Any]) -> str:
     lines = [
         f"### murso-edge gate: {'PASSED' if g['passed'] else 'FAILED'} on `{g['target']}` ({g['target_description']})",
+        "",
+        f"Deploy backend: {deploy_line(g)}.",
         "",
         "| " + " | ".join(ROW_HEADER) + " |",
         "|" + "---|" * len(ROW_HEADER),
@@ -278,13 +304,18 @@ def gate_markdown(g: dict[str, Any]) -> str:
 
 
 def gate_junit(g: dict[str, Any]) -> str:
-    fails = sum(c["status"] == "fail" for c in g["checks"])
+    fails = sum(c["status"] == "fail" for c in g["checks"]) + (g["deploy"]["status"] == "fail")
     skipped = sum(c["status"] == "skipped" for c in g["checks"])
     out = [
         '<?xml version="1.0" encoding="UTF-8"?>',
-        f'<testsuite name="murso-edge-gate.{escape(g["target"])}" tests="{len(g["checks"])}" failures="{fails}" '
+        f'<testsuite name="murso-edge-gate.{escape(g["target"])}" tests="{len(g["checks"]) + 1}" failures="{fails}" '
         f'skipped="{skipped}" errors="0">',
+        f'  <testcase classname="murso_edge.gate.{escape(g["target"])}" name="deploy_backend">',
     ]
+    line = escape(deploy_line(g), {chr(34): "&quot;"})
+    if g["deploy"]["status"] == "fail":
+        out.append(f'    <failure message="{line}">no backend can deploy the candidate on the target</failure>')
+    out += [f"    <system-out>{escape(deploy_line(g))}</system-out>", "  </testcase>"]
     for c in g["checks"]:
         out.append(f'  <testcase classname="murso_edge.gate.{escape(g["target"])}" name="{escape(c["id"])}">')
         text = f"measured {_fmt(c['value'], c['unit'])}, limit {_fmt(c['limit'], c['unit'])}"

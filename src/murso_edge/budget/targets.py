@@ -4,15 +4,20 @@ Latency here is an **estimate**: multiply-accumulates per frame divided by an ef
 published MobileNet-v2 latencies (~300 M MACs at 224x224) and scaled linearly with the clock. It says whether a
 model is in the right range for a core, not what it will measure on the board. Users add a profile by dropping
 a YAML file next to the shipped ones (or passing its path); no code changes.
+
+A profile also names what deploys it (``deploy: {backend, arch, alternatives}``, checked against
+:mod:`murso_edge.deploy_targets`): the int8 rate applies only where that backend runs int8 layers on integer
+kernels on that arch, and a profile may give a backend its own measured rates (``throughput.backends``).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from murso_edge.config import load_config
+from murso_edge.deploy_targets import BACKENDS, DeploySpec, runs_int8
 from murso_edge.errors import UserError
 from murso_edge.precision import Precision
 
@@ -26,6 +31,17 @@ def _targets_dirs() -> list[Path]:
     return [cwd, TARGETS_DIR] if cwd.resolve() != TARGETS_DIR.resolve() else [TARGETS_DIR]
 
 
+class BackendRate(BaseModel):
+    """A backend's own effective rates on this core (at the profile's ``reference_clock_mhz``), where measured: a
+    figure left out falls back to the profile's generic one."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    fp32_gmacs: float | None = Field(None, gt=0)
+    int8_gmacs: float | None = Field(None, gt=0)
+    calibration: str  # where the figures come from
+
+
 class Throughput(BaseModel):
     """Effective multiply-accumulates per second of the whole CPU cluster at ``reference_clock_mhz``."""
 
@@ -35,6 +51,15 @@ class Throughput(BaseModel):
     int8_gmacs: float = Field(gt=0)
     reference_clock_mhz: float = Field(gt=0)
     calibration: str  # where the figures come from (published latency, assumption for int8)
+    backends: dict[str, BackendRate] = {}
+
+    @field_validator("backends")
+    @classmethod
+    def _known_backends(cls, v: dict[str, BackendRate]) -> dict[str, BackendRate]:
+        for name in v:
+            if name not in BACKENDS:
+                raise ValueError(f"unknown backend {name!r} (known: {', '.join(BACKENDS)})")
+        return v
 
 
 class TargetProfile(BaseModel):
@@ -51,24 +76,46 @@ class TargetProfile(BaseModel):
     model_ddr_share: float = Field(gt=0, le=1)  # fraction of DDR the flight software grants the model
     simd: str = ""
     throughput: Throughput
+    deploy: DeploySpec | None = None  # None: nothing deploys this target, and the gate does not pass it
     sources: str = ""
 
     @property
     def model_memory_bytes(self) -> int:
         return int(self.ddr_bytes * self.model_ddr_share)
 
-    def rate_gmacs(self, precision: Precision) -> float:
-        """Effective GMAC/s at this profile's clock for a model of ``precision``: the integer rate where layers
-        compute on integers (weights and activations quantized; sub-8-bit weights run on the same int8 kernels,
-        no faster), else the float rate (a weight-only quantized model dequantizes and computes in float)."""
-        rate = self.throughput.int8_gmacs if precision.integer_compute else self.throughput.fp32_gmacs
+    def arch_for(self, backend: str) -> str | None:
+        """The arch this profile deploys ``backend`` on (its default or one of its alternatives), else None."""
+        if self.deploy is None:
+            return None
+        for opt in (self.deploy, *self.deploy.alternatives):
+            if opt.backend == backend:
+                return opt.arch
+        return None
+
+    def rate_gmacs(self, precision: Precision, backend: str | None = None) -> float:
+        """Effective GMAC/s at this profile's clock for a model of ``precision`` run by ``backend`` (default: the
+        profile's deploying backend): the integer rate where layers compute on integers (weights and activations
+        quantized; sub-8-bit weights run on the same int8 kernels, no faster) *and* the backend runs int8 kernels
+        on this profile's arch, else the float rate (a weight-only quantized model dequantizes and computes in
+        float). The backend's own figure from ``throughput.backends`` where the profile gives one."""
+        if backend is None and self.deploy is not None:
+            backend = self.deploy.backend
+        integer = precision.integer_compute
+        arch = self.arch_for(backend) if backend is not None else None
+        if integer and arch is not None:
+            integer = runs_int8(backend, arch)
+        own = self.throughput.backends.get(backend) if backend is not None else None
+        if integer:
+            rate = own.int8_gmacs if own and own.int8_gmacs else self.throughput.int8_gmacs
+        else:
+            rate = own.fp32_gmacs if own and own.fp32_gmacs else self.throughput.fp32_gmacs
         return rate * self.clock_mhz / self.throughput.reference_clock_mhz
 
-    def estimate_latency_ms(self, macs: int, precision: Precision | str) -> float:
+    def estimate_latency_ms(self, macs: int, precision: Precision | str, backend: str | None = None) -> float:
         """Estimated latency of one frame (ms) at this profile's clock; ``precision`` typed, or its name."""
         if isinstance(precision, str):
             precision = Precision.parse(precision)
-        return macs / (self.rate_gmacs(precision) * 1e9) * 1e3
+        return macs / (self.rate_gmacs(precision, backend) * 1e9) * 1e3
 
     def memory(self, field: str) -> int:
         """A memory size by name, for budget limits written as ``l2``, ``ocm`` or ``model_memory``."""

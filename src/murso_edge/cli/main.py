@@ -446,7 +446,7 @@ def gate(
     with _fail_closed("gate could not write its outputs: "), staged_dir(out, inputs=[report], kind="gate") as stage:
         written = write_gate_outputs(g, stage)
     paths = {name: out / name for name in written}
-    from murso_edge.budget.gate import ROW_HEADER, gate_rows, gate_title
+    from murso_edge.budget.gate import ROW_HEADER, deploy_line, gate_rows, gate_title
 
     t = Table(title=gate_title(g))
     for col in ROW_HEADER:
@@ -454,6 +454,7 @@ def gate(
     for row in gate_rows(g):
         t.add_row(*row)
     console.print(t)
+    console.print(deploy_line(g), soft_wrap=True, markup=False, highlight=False)
     console.print(f"{g['note']}; wrote {', '.join(str(p) for p in paths.values())}")
     if summary_file:
         _append_summary(summary_file, gate_markdown(g))
