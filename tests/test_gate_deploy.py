@@ -226,3 +226,10 @@ def test_gate_passes_a_symmetric_int8_candidate_on_zynq_via_ncnn(tiny_int8_symme
     assert "deployed on zynq-7020 by ncnn (armv7)" in r.output and "murso-run" in r.output
     lat = next(c for c in g["checks"] if c["id"] == "latency_ms_estimate")["value"]
     assert lat == pytest.approx(g["graph"]["macs"] / (1.808e9 * 667 / 650) * 1e3, rel=1e-12)  # the int8 rate
+
+
+def test_deploy_of_a_profile_without_deploy_is_a_user_error(tmp_path):
+    prof = load_target(str(_profile(tmp_path, drop=True)))
+    assert prof.deploy is None
+    with pytest.raises(UserError, match="names no deploy backend"):
+        dt.deploy_of(prof)

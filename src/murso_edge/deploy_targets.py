@@ -22,6 +22,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, field_validator
 
+from murso_edge.errors import UserError
 from murso_edge.precision import Precision
 
 ARCHES = ("armv7", "aarch64", "x86_64")
@@ -99,10 +100,15 @@ class DeploySpec(DeployOption):
 
 
 def deploy_of(profile: Any) -> tuple[str, str]:
-    """(backend, arch) that deploy a target profile by default; ValueError for a profile without ``deploy``."""
+    """(backend, arch) that deploy a target profile (a ``TargetProfile``) by default: what ``export --target``
+    builds when no ``--backend`` is given. A profile without ``deploy:`` is a user error (one line, exit 2): guessing
+    a backend for it would build a bundle the board may not run."""
     spec = getattr(profile, "deploy", None)
     if spec is None:
-        raise ValueError(f"target profile {getattr(profile, 'name', '?')!r} names no deploy backend (no 'deploy:')")
+        raise UserError(
+            f"target profile {getattr(profile, 'name', '?')!r} names no deploy backend: add "
+            "deploy: {backend: ..., arch: ...} to it (backends: " + ", ".join(BACKENDS) + ")"
+        )
     return spec.backend, spec.arch
 
 
