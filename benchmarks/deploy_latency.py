@@ -9,9 +9,10 @@
 ``--model LABEL=PATH`` takes a model file (``.onnx``: onnxruntime with every host rewrite, as ``quantize`` times it;
 ``.param`` with its ``.bin`` beside it: ncnn) or a bundle folder (an onnxruntime bundle's ``model.onnx``, the
 pre-optimised graph, opened as ``run.py`` opens it; an ncnn bundle's one ``*.param``), so the same command times
-the bundles ``export`` writes. All sessions are called in turn, one inference each, run after run
-(``murso_edge.runtime.timing.time_interleaved``), so drift and background load reach every one alike; the figures
-are this host's, never a board's.
+the bundles ``export`` writes. All sessions are called in turn, one inference each, round after round, the order
+rotated every round, so drift and background load reach every one alike. Each call's wall time and the process's
+CPU time are recorded: on a loaded host the wall time includes waiting for a core, and a 1-thread session's CPU time
+does not (it is the steadier figure there). The figures are this host's, never a board's.
 
 ``--make-ncnn DIR`` converts the float checkpoint with pnnx (``DIR/fp32.param``) and derives a **timing-only** int8
 ncnn model from it (``DIR/int8.param``): every Convolution, ConvolutionDepthWise and InnerProduct but the stem (kept
@@ -198,11 +199,35 @@ def _runner(spec: Path, threads: int):
     raise SystemExit(f"{spec}: expected a .onnx, a .param or a bundle folder")
 
 
+def _interleaved(fns: dict, runs: int, warmup: int) -> dict[str, dict]:
+    """Each callable once per round, round after round, the order rotated every round (so no session always follows
+    the same one): wall time (perf_counter) and this process's CPU time (process_time) of every call. On a loaded
+    host the wall time includes waiting for a core; the CPU time of a 1-thread session does not."""
+    import time
+
+    names = list(fns)
+    for _ in range(warmup):
+        for k in names:
+            fns[k]()
+    wall: dict[str, list[float]] = {k: [] for k in names}
+    cpu: dict[str, list[float]] = {k: [] for k in names}
+    for r in range(runs):
+        for k in names[r % len(names) :] + names[: r % len(names)]:
+            c0, t0 = time.process_time(), time.perf_counter()
+            fns[k]()
+            t1, c1 = time.perf_counter(), time.process_time()
+            wall[k].append((t1 - t0) * 1e3)
+            cpu[k].append((c1 - c0) * 1e3)
+    return {
+        k: {"median_ms": float(np.median(wall[k])), "p90_ms": float(np.percentile(wall[k], 90)),
+            "cpu_median_ms": float(np.median(cpu[k])), "cpu_p90_ms": float(np.percentile(cpu[k], 90)), "runs": runs}
+        for k in names
+    }  # fmt: skip
+
+
 def benchmark(models: dict[str, Path], threads: list[int], runs: int, warmup: int, size: tuple[int, int]) -> dict:
     import ncnn
     import onnxruntime as ort
-
-    from murso_edge.runtime.timing import time_interleaved
 
     w, h = size
     x = np.random.default_rng(0).normal(size=(3, h, w)).astype(np.float32)
@@ -212,14 +237,20 @@ def benchmark(models: dict[str, Path], threads: list[int], runs: int, warmup: in
         for label, path in models.items():
             _, run = _runner(path, t)
             fns[label] = lambda run=run: run(x)
-        results[t] = time_interleaved(fns, runs, warmup, progress=None)
+        load0 = os.getloadavg()[0]
+        results[t] = _interleaved(fns, runs, warmup)
         print(
             f"batch 1, input {w}x{h}, {t} thread(s), {runs} interleaved runs after {warmup} warm-up rounds, "
             f"onnxruntime {ort.__version__}, ncnn {ncnn.__version__}, {platform.processor() or platform.machine()} "
-            f"({os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end)"
+            f"({os.cpu_count()} cores; 1-minute load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)",
+            flush=True,
         )
         for k, v in results[t].items():
-            print(f"  {k:12s} median {v['median_ms']:8.2f} ms   p90 {v['p90_ms']:8.2f} ms   n {v['runs']}")
+            print(
+                f"  {k:12s} wall median {v['median_ms']:8.2f} ms  p90 {v['p90_ms']:8.2f} ms   "
+                f"CPU median {v['cpu_median_ms']:7.2f} ms  p90 {v['cpu_p90_ms']:7.2f} ms   n {v['runs']}",
+                flush=True,
+            )
     return results
 
 
