@@ -46,4 +46,4 @@ batch_size: 32
 total_images: 140000
 val_every_images: 10000
 checkpoint_every_images: 5000
-threads: 2
+threads: 1           # 2 until 90,016 images; 1 since, on cores shared with other work (2 threads spun)
