@@ -662,6 +662,19 @@ def release(
     console.print(f"wrote {out} and {out.with_suffix('.card.json')}")
 
 
+@app.command("build-runner")
+@user_errors
+def build_runner(
+    arch: str = typer.Option(..., "--arch", help="armv7 (Zynq-7000 Cortex-A9), aarch64 (Cortex-A53) or x86_64."),
+    jobs: int | None = typer.Option(None, "--jobs", min=1, help="Parallel compile jobs (default: all cores)."),
+) -> None:
+    """Build murso-run, the static board program for ncnn bundles (fetches ncnn's pinned source into build/)."""
+    from murso_edge.runner_build import build_runner as build
+
+    binary, seconds = build(arch, jobs)
+    console.print(f"built {binary} ({binary.stat().st_size} bytes, static) in {seconds:.0f} s", soft_wrap=True)
+
+
 def main() -> None:
     app()
 
