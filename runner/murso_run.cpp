@@ -1056,10 +1056,20 @@ static void check_output(const std::string& what, const std::string& out, const 
     if (real.rfind(breal + "/", 0) == 0)
         throw Error(out + ": " + what + " lies inside the bundle folder, where an unlisted file makes murso-run refuse "
                                         "the bundle; write it elsewhere");
-    size_t slash = real.find_last_of('/');
-    std::string parent = slash == std::string::npos ? "." : real.substr(0, slash);
-    if (parent.empty()) parent = "/";
-    if (!is_dir(parent)) throw Error(out + ": " + parent + " is not a folder");
+    // run.py creates missing parent folders; a parent (or ancestor) that is a file is refused
+    for (size_t i = real.find('/', 1); i != std::string::npos; i = real.find('/', i + 1)) {
+        const std::string up = real.substr(0, i);
+        struct stat su;
+        if (stat(up.c_str(), &su) == 0 && !S_ISDIR(su.st_mode)) throw Error(out + ": " + up + " is not a folder");
+    }
+}
+
+static void make_parents(const std::string& path) {
+    const std::string real = realpath_of(path);
+    for (size_t i = real.find('/', 1); i != std::string::npos; i = real.find('/', i + 1)) {
+        const std::string up = real.substr(0, i);
+        if (mkdir(up.c_str(), 0777) != 0 && errno != EEXIST) throw Error(up + ": " + std::strerror(errno));
+    }
 }
 
 static void atomic_write(const std::string& path, const std::string& data) {
@@ -1248,8 +1258,12 @@ static int run(const Args& a) {
         timing += csv_field(f) + buf;
         ms.push_back(dt);
     }
+    make_parents(a.out);
     atomic_write(a.out, csv);
-    if (!a.timing.empty()) atomic_write(a.timing, timing);
+    if (!a.timing.empty()) {
+        make_parents(a.timing);
+        atomic_write(a.timing, timing);
+    }
     std::vector<double> sorted = ms;
     std::sort(sorted.begin(), sorted.end());
     double median = sorted.size() % 2 ? sorted[sorted.size() / 2]

@@ -327,7 +327,8 @@ def test_refusals_are_one_line_and_exit_2(runner_x86, bundle_copy, images, tmp_p
     _refused(run(imgs=empty), "no images")
     _refused(run(o=images / sorted(p.name for p in images.iterdir())[0]), "would overwrite the input image")
     _refused(run(o=b / "manifest.json"), "would overwrite the input bundle manifest")
-    _refused(run(o=tmp_path / "nodir" / "o.csv"), "is not a folder")
+    (tmp_path / "afile").write_text("x")
+    _refused(run(o=tmp_path / "afile" / "o.csv"), "afile is not a folder")
     notimg = tmp_path / "notimg"
     notimg.mkdir()
     (notimg / "a.png").write_text("not a picture\n")
