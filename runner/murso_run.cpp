@@ -882,6 +882,8 @@ Pose decode_pose(const std::vector<float>& pos, const std::vector<float>& ori, c
 
 // ------------------------------------------------------------------------------------------------ model
 
+static void atomic_write(const std::string& path, const std::string& data);
+
 struct Model {
     ncnn::Net net;
     std::string param, weights;  // the verified bytes: ncnn keeps pointers into the weights
@@ -942,6 +944,12 @@ static void open_model(Model& mdl, const Bundle& b, const Preprocess& pre, int t
                 throw Error(where + ": 'options." + it.key() + "': true is not supported (murso-run runs fp32/int8 only)");
         }
     }
+#if defined(__x86_64__) || defined(__i386__)
+    // ncnn's packed (SSE/AVX) int8 depthwise kernels dequantize with an approximate reciprocal (_mm_rcp_ps, 12 bits:
+    // up to 4e-4 relative error per channel), its ARM kernels with a true division; unpacked, x86 divides too. The
+    // x86 build is the host's reference of the board's numbers, so it gives up the packed layout for them.
+    mdl.net.opt.use_packing_layout = std::getenv("MURSO_RUN_X86_PACKED") != nullptr;
+#endif
     mdl.net.opt.num_threads = threads;
     mdl.net.opt.openmp_blocktime = 0;
     mdl.param = b.files.at(b.manifest["model"].get<std::string>());
@@ -996,6 +1004,34 @@ static void infer(Model& mdl, const std::vector<float>& x, std::vector<float>& p
     };
     flat(p, mdl.pos_len, pos);
     flat(o, mdl.ori_len, ori);
+    // Diagnostic (comparing ISAs layer by layer): MURSO_RUN_DUMP_DIR=D MURSO_RUN_DUMP="1 2 3" writes those blobs of
+    // the first image to D/<blob>.f32 (elempack 1, channel alignment dropped).
+    static bool dumped = false;
+    const char* dump_dir = std::getenv("MURSO_RUN_DUMP_DIR");
+    const char* dump = std::getenv("MURSO_RUN_DUMP");
+    if (!dumped && dump_dir && dump) {
+        dumped = true;
+        ncnn::Extractor dx = mdl.net.create_extractor();
+        dx.set_light_mode(false);  // keep the intermediate blobs
+        dx.input(mdl.in_blob.c_str(), in);
+        std::string names = dump, name;
+        for (size_t i = 0; i <= names.size(); i++) {
+            if (i < names.size() && names[i] != ' ') {
+                name += names[i];
+                continue;
+            }
+            if (name.empty()) continue;
+            ncnn::Mat m;
+            if (dx.extract(name.c_str(), m) == 0) {
+                ncnn::Mat u = m;
+                if (u.elempack != 1) ncnn::convert_packing(m, u, 1, mdl.net.opt);
+                ncnn::Mat f = u.reshape(u.w * u.h * u.d * u.c);
+                std::string bytes(static_cast<const char*>(f.data), size_t(f.w) * 4);
+                atomic_write(join(dump_dir, name + ".f32"), bytes);
+            }
+            name.clear();
+        }
+    }
     for (float v : pos)
         if (!std::isfinite(v)) throw Error(path + ": the model produced a non-finite position");
     for (float v : ori)

@@ -197,6 +197,7 @@ def _reference_poses(bundle: Path, folder: Path) -> dict[str, np.ndarray]:
     for k, v in cfg["options"].items():
         setattr(net.opt, k, v)
     net.opt.num_threads = 1
+    net.opt.use_packing_layout = False  # as murso-run on x86: ncnn's packed x86 int8 kernels use an approximate 1/x
     assert net.load_param(str(bundle / "model.ncnn.param")) == 0
     assert net.load_model(str(bundle / "model.ncnn.bin")) == 0
     rows = {}
