@@ -83,6 +83,7 @@ ql, tl = np.stack([lab[n][0] for n in names]), np.stack([lab[n][1] for n in name
 r_x86, r_arm = esa_score(ql, tl, qx, tx), esa_score(ql, tl, qa, ta)
 esa_rel = (r_arm["esa"] - r_x86["esa"]) / r_x86["esa"]
 se = paired_se_rel(r_arm["per_image"]["score"], r_x86["per_image"]["score"])
+angle = np.rad2deg(2 * np.arccos(np.clip(np.abs((qa * qx).sum(1)), 0.0, 1.0)))  # between the two runs, per image
 
 
 def peak_rss_kb(path: Path) -> int:
@@ -103,6 +104,8 @@ out = {
     "n_images": len(names),
     "max_abs_quaternion_diff": float(np.abs(qa * np.where((qa * qx).sum(1, keepdims=True) < 0, -1.0, 1.0) - qx).max()),
     "max_abs_position_diff_m": float(np.abs(ta - tx).max()),
+    "angle_deg_median": float(np.median(angle)),
+    "angle_deg_max": float(angle.max()),
     "esa_x86_64": r_x86["esa"],
     "esa_" + arch: r_arm["esa"],
     "esa_rel": esa_rel,
@@ -121,5 +124,7 @@ for k, v in out.items():
 ok = out["max_abs_quaternion_diff"] <= 1e-4 and out["max_abs_position_diff_m"] <= 1e-4 and abs(esa_rel) <= 1e-3
 print("PASS" if ok else "FAIL", "(poses within 1e-4 in every component, ESA within 0.1 %)")
 print("(peak RSS and time under emulation include qemu; the time is not a board figure)")
+print("(int8: ncnn's ARM and x86 kernels accumulate the dequantised sums in different float orders, so a value near a")
+print(" requantisation boundary can round to the neighbouring integer on one ISA; see the angle and ESA lines)")
 sys.exit(0 if ok else 1)
 EOF
