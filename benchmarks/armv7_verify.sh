@@ -124,7 +124,8 @@ for k, v in out.items():
 ok = out["max_abs_quaternion_diff"] <= 1e-4 and out["max_abs_position_diff_m"] <= 1e-4 and abs(esa_rel) <= 1e-3
 print("PASS" if ok else "FAIL", "(poses within 1e-4 in every component, ESA within 0.1 %)")
 print("(peak RSS and time under emulation include qemu; the time is not a board figure)")
-print("(int8: ncnn's ARM and x86 kernels accumulate the dequantised sums in different float orders, so a value near a")
-print(" requantisation boundary can round to the neighbouring integer on one ISA; see the angle and ESA lines)")
+print("(int8: ncnn's ARM and x86 kernels can differ in the last bit of a dequantised value (armv7 NEON divides by")
+print(" reciprocal steps), and a value next to a requantisation boundary then rounds to the neighbouring integer on one")
+print(" ISA and propagates; see the angle and ESA lines)")
 sys.exit(0 if ok else 1)
 EOF
