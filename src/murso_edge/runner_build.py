@@ -185,7 +185,8 @@ def build_runner(arch: str, jobs: int | None = None, root: Path | None = None) -
     if not (RUNNER_SOURCE / "CMakeLists.txt").is_file():
         raise UserError(f"{RUNNER_SOURCE}: runner sources not found (build-runner needs a murso-edge source checkout)")
     t0 = time.perf_counter()
-    src = fetch_ncnn_source((root or BUILD_ROOT) / "ncnn-src")
+    root = (root or BUILD_ROOT).resolve()  # cmake resolves relative paths against its own folders, not ours
+    src = fetch_ncnn_source(root / "ncnn-src")
     out = build_dir(arch, root)
     out.mkdir(parents=True, exist_ok=True)
     log = out / "build.log"
