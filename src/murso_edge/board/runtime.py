@@ -691,6 +691,10 @@ def open_session(bundle: Path, manifest: dict[str, Any], threads: int | None):
     """An onnxruntime session over the verified model bytes; a model onnxruntime cannot load is a bundle error."""
     import onnxruntime as ort
 
+    backend = manifest.get("backend", "onnxruntime")  # bundles before the key existed are onnxruntime ones
+    if backend != "onnxruntime":
+        runner = manifest.get("runtime", "its runner")
+        raise BundleError(f"{bundle}: a {backend!r} bundle: run it with {runner}, not run.py")
     name = manifest.get("model", "model.onnx")
     data = read_verified(bundle, manifest, name)
     opts = ort.SessionOptions()

@@ -546,15 +546,26 @@ def export(
     report: Path | None = typer.Option(None, "--report", help="Or: the report.json of a run."),
     candidate: str | None = typer.Option(None, "--candidate", help="Candidate to bundle (default: the final one)."),
     out: Path = typer.Option(Path("bundle"), "--out", help="Bundle folder to write."),
-    target: str | None = typer.Option(None, "--target", help="Record this target profile in the manifest."),
+    target: str | None = typer.Option(
+        None, "--target", help="Record this target profile in the manifest (its deploy backend/arch are the defaults)."
+    ),
+    backend: str | None = typer.Option(
+        None, "--backend", help="onnxruntime or ncnn (default: the target profile's, else onnxruntime)."
+    ),
+    arch: str | None = typer.Option(None, "--arch", help="armv7, aarch64 or x86_64: the board the bundle is for."),
     precision: str | None = typer.Option(None, "--precision", help="Deprecated: 'fp32' = --candidate fp32."),
     sign_key: Path | None = typer.Option(
         None, "--sign-key", help="Sign the bundle digest with this Ed25519 private key (murso-edge keygen makes one)."
     ),
     set_: list[str] = typer.Option([], "--set", help="Override one recipe field."),
 ) -> None:
-    """Write the deploy bundle: a candidate with in-graph decoding, pre-processing spec, runtime, manifest."""
+    """Write the deploy bundle for one backend: the candidate's model files, pre-processing and decoding specs,
+    manifest (onnxruntime: in-graph decoding and run.py; ncnn: param/bin for murso-run)."""
+    from murso_edge.export.backends import check_backend_arch
     from murso_edge.export.bundle import export_bundle, report_of
+
+    if backend is not None:
+        check_backend_arch(backend, arch)
 
     if (recipe is None) == (report is None):
         raise UserError("export: give exactly one of --recipe or --report")
@@ -569,8 +580,9 @@ def export(
 
         report = report_of(load_recipe(recipe, set_).output)
     assert report is not None
-    man = export_bundle(report, out, target, candidate, sign_key)
-    t = Table(title=f"bundle {out} (candidate {man['model_card']['candidate']})")
+    man = export_bundle(report, out, target, candidate, sign_key, backend, arch)
+    where = f"{man['backend']}" + (f"/{man['arch']}" if man.get("arch") else "")
+    t = Table(title=f"bundle {out} (candidate {man['model_card']['candidate']}, {where})")
     t.add_column("file")
     t.add_column("bytes", justify="right")
     t.add_column("sha256")

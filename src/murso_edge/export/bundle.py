@@ -1,15 +1,12 @@
-"""``murso-edge export``: the folder a user copies to the board.
+"""``murso-edge export``: the folder a user copies to the board, for one deploy backend.
 
-Contents: ``model.qdq.onnx`` (``model.float.onnx`` in an fp32 bundle; the int8 QDQ artifact with pose decoding
-appended, so the graph maps an image to ``position`` and ``quaternion``; standard ONNX operators, the input for TVM
-or another runtime), ``model.onnx`` (the same graph as onnxruntime fuses it, saved offline without x86-only
-rewrites: what ``run.py`` runs, with graph optimisations off, so that x86 and ARM execute the same kernels; see
-``export/ort_optimize.py``), ``preprocess.json``, ``decoding.json`` (the bins' quaternions, for runtimes that would
-rather decode themselves), ``run.py`` (the torch-free board runtime, :mod:`murso_edge.board.runtime`),
+The bundle contract, shared by every backend (:mod:`murso_edge.export.backends`): ``preprocess.json``,
+``decoding.json`` (the bins' quaternions and the position encoding, for runtimes that decode themselves),
 ``pil_resize.py`` for a model fed the authors' way, and ``manifest.json`` (sha256 of every file, the model card's
-metrics, the target profile, tool and library versions, the bundle digest and, with ``--sign-key``, an Ed25519
-signature of it). Written to a staging folder and renamed into place; the signing key is read and checked before
-anything is built.
+metrics, the backend and arch, the target profile, tool and library versions, the bundle digest and, with
+``--sign-key``, an Ed25519 signature of it). The backend writes the model files (onnxruntime: the ONNX graphs and
+``run.py``; ncnn: ``model.ncnn.param``/``.bin`` and ``ncnn.json``). Written to a staging folder and renamed into
+place; the signing key is read and checked, and the backend/arch pair refused, before anything is built.
 """
 
 from __future__ import annotations
@@ -21,14 +18,13 @@ from typing import Any
 
 import numpy as np
 import onnx
-from onnxruntime import __version__ as ort_version
 
 from murso_edge.board import runtime as board
 from murso_edge.errors import UserError
 from murso_edge.export.artifacts import REPORT_JSON, sha256_file, versions
-from murso_edge.export.decode_graph import SQUARINGS, append_decoding
-from murso_edge.export.onnx_graph import get_meta, save_onnx_atomic, set_meta
-from murso_edge.export.ort_optimize import HOST_ONLY_OPTIMIZERS, optimize_offline
+from murso_edge.export.backends import ExportJob, check_backend_arch, deploy_defaults, load_backend
+from murso_edge.export.decode_graph import SQUARINGS
+from murso_edge.export.onnx_graph import get_meta
 from murso_edge.export.signing import load_signing_key, manifest_text, signed
 from murso_edge.io import staged_dir
 from murso_edge.pipeline.report import load_report, select_candidate
@@ -58,9 +54,18 @@ def export_bundle(
     target: str | None = None,
     candidate: str | None = None,
     sign_key: Path | None = None,
+    backend: str | None = None,
+    arch: str | None = None,
 ) -> dict[str, Any]:
-    """Bundle one candidate of a run (default: the report's final one; ``fp32`` for the float twin); with
-    ``sign_key``, sign it (the key is read first: a missing or malformed key costs no build)."""
+    """Bundle one candidate of a run (default: the report's final one; ``fp32`` for the float twin) for ``backend``
+    (default: the one the target profile names, else onnxruntime) and ``arch``; with ``sign_key``, sign it (the key
+    is read first: a missing or malformed key costs no build)."""
+    default_backend, default_arch = deploy_defaults(target)
+    if backend is None:
+        backend = default_backend
+    if arch is None and backend == default_backend:
+        arch = default_arch
+    check_backend_arch(backend, arch)
     key = load_signing_key(sign_key) if sign_key is not None else None
     report = load_report(report_path)
     cand = select_candidate(report, report_path, candidate)
@@ -83,18 +88,17 @@ def export_bundle(
         from murso_edge.budget.targets import load_target
 
         profile = load_target(target).model_dump()
-
-    decoded = append_decoding(proto, meta.model.orientation_bins(), meta.model.position_encoding)
-    set_meta(decoded, meta)
+    job = ExportJob(report_path, cand, art, proto, meta, numerics, arch)
+    builder = load_backend(backend)
+    if hasattr(builder, "check"):  # refusals that need the candidate (ncnn: asymmetric activations) cost no staging
+        builder.check(job)
 
     inputs = [report_path.parent, report_path, *([sign_key] if sign_key is not None else [])]
     with staged_dir(out, inputs=inputs, kind="bundle") as stage:
-        portable = "model.qdq.onnx" if numerics.quantized else "model.float.onnx"
-        save_onnx_atomic(decoded, stage / portable)
-        optimize_offline(stage / portable, stage / "model.onnx")
+        built = builder.build(job, stage)
         pre = meta.preprocessing
         _write_json(
-            stage / "preprocess.json",
+            stage / board.PREPROCESS_FILE,
             {
                 "input_name": "image",
                 "layout": "NCHW",
@@ -115,19 +119,19 @@ def export_bundle(
             },
         )
         dec: dict[str, Any] = {
-            "in_graph": True,
+            "in_graph": built.decoding_in_graph,
             "position_encoding": meta.model.position_encoding,
             "bins": meta.model.bins,
-            "power_iteration_squarings": SQUARINGS,
             "quaternion_convention": "scalar-first Hamilton, q_vbs2tango (SPEED)",
         }
+        if built.decoding_in_graph:
+            dec["power_iteration_squarings"] = SQUARINGS
         ob = meta.model.orientation_bins()
         if ob is not None:
             dec["bin_quaternions"] = np.round(ob.quaternions, 9).tolist()
             dec["redundant_bins"] = np.flatnonzero(ob.redundant).tolist()
             dec["bin_grid_indices"] = ob.indices.tolist()  # each output's index into the bins^3 grid
         _write_json(stage / "decoding.json", dec)
-        shutil.copyfile(board.__file__, stage / "run.py")
         if pre.resize == "pil_bilinear":
             from murso_edge.data import pil_resize
 
@@ -136,18 +140,11 @@ def export_bundle(
         manifest = {
             "format": board.BUNDLE_FORMAT,
             "format_version": board.BUNDLE_FORMAT_VERSION,
-            "model": "model.onnx",
-            "graph": {
-                "pre_optimized": True,
-                "optimized_by": f"onnxruntime {ort_version} (ORT_ENABLE_ALL without {', '.join(HOST_ONLY_OPTIMIZERS)})",
-                "load_with": "graph optimizations disabled (ORT_DISABLE_ALL)",
-                "portable_model": portable,
-            },
+            "backend": backend,
+            "arch": arch,
+            **built.manifest,
             "precision": precision,
             "numerics": numerics.record(),
-            "runtime": "run.py",
-            "inputs": {"image": ["batch", 3, pre.input_height, pre.input_width]},
-            "outputs": {"position": ["batch", 3], "quaternion": ["batch", 4]},
             "files": files,
             "model_card": {
                 "source_model": report.get("model"),
@@ -161,7 +158,7 @@ def export_bundle(
             },
             "quantize_report_sha256": sha256_file(report_path),
             "target": profile,
-            "requirements": ["numpy", "onnxruntime", "opencv-python-headless"],
+            "requirements": built.requirements,
             "versions": versions(),
         }
         # bundle_digest: the hash of the manifest's content, which hashes every file; the signature signs that digest
