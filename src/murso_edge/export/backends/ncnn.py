@@ -59,6 +59,10 @@ WEIGHTLESS = (
     "Crop",
     "Padding",
     "Permute",
+    "Reduction",
+    "Squeeze",
+    "ExpandDims",
+    "UnaryOp",
 )
 SYMMETRIC_HINT = "activations: {dtype: int8, symmetric: true}"
 # What the x86 parity (benchmarks/ncnn_parity.py) was measured with: fp32 storage and arithmetic everywhere.
