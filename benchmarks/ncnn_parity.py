@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -115,6 +116,14 @@ def layer_steps(art: Path, bundle: Path, pred: NcnnPosePredictor, x: np.ndarray)
 
 
 def main() -> None:
+    tmp = Path(tempfile.mkdtemp(prefix="ncnn-parity-"))
+    try:
+        run(tmp)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def run(tmp: Path) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--report", type=Path, required=True)
     ap.add_argument("--candidate", action="append", help="candidate name (repeatable; default: the final one)")
@@ -125,7 +134,6 @@ def main() -> None:
     a = ap.parse_args()
     report = load_report(a.report)
     names = a.candidate or [report.get("final")]
-    tmp = Path(tempfile.mkdtemp(prefix="ncnn-parity-"))
     runs = []
     for name in names:
         cand = select_candidate(report, a.report, name)

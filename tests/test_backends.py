@@ -280,3 +280,66 @@ def test_ncnn_fp32_of_the_reference_model_matches_torch(tmp_path):
         o = np.array(ex.extract(cfg["outputs"]["orientation"]["blob"])[1])
         assert np.abs(p - pos[i]).max() < 1e-4  # the issue's pnnx trial: 2e-5 on pos, 3e-4 on the logits
         assert np.abs(o - ori[i]).max() < 1e-3
+
+
+@needs_ncnn
+def test_ncnn_export_is_deterministic(bundles, sym_int8, tmp_path):
+    r = _export(sym_int8, tmp_path / "again", "--backend", "ncnn", "--arch", "armv7")
+    assert r.exit_code == 0, r.output
+    first = json.loads((bundles["ncnn"] / board.MANIFEST).read_text())
+    again = json.loads((tmp_path / "again" / board.MANIFEST).read_text())
+    assert again["files"] == first["files"] and again["bundle_digest"] == first["bundle_digest"]
+
+
+@pytest.mark.slow
+@needs_ncnn
+def test_ncnn_carries_a_pow2_qat_candidate(tmp_path):
+    """A torchao PT2E candidate (dynamo-exported QDQ, per-tensor power-of-two scales, int8 activations) maps like a
+    PTQ one: every layer int8, every ncnn scale a power of two, the heads as onnxruntime computes them."""
+    import onnxruntime as ort
+
+    from murso_edge.export.backends import ExportJob
+    from murso_edge.export.backends import ncnn as ncnn_backend
+    from murso_edge.export.onnx_graph import get_meta
+    from murso_edge.model import MobileURSONet
+    from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
+    from murso_edge.precision import Precision
+    from murso_edge.qat.export import export_qdq
+    from murso_edge.qat.prepare import calibrate, convert, prepare_qat_model
+    from murso_edge.qat.scheme import QatScheme
+
+    torch.manual_seed(0)
+    model = MobileURSONet(bins=4, position_encoding="uv_logz").eval()
+    meta = CheckpointMeta(model=model.config, preprocessing=Preprocessing(input_width=64, input_height=40))
+    prepared, _ = prepare_qat_model(model, QatScheme(weights="per_tensor", activations="int8", pow2=True), (40, 64))
+    rng = np.random.default_rng(0)
+    calibrate(prepared, [rng.standard_normal((4, 3, 40, 64)).astype(np.float32) for _ in range(2)])
+    path = tmp_path / "model_qat.onnx"
+    export_qdq(convert(prepared), meta, path)
+    proto = onnx.load(str(path))
+    stage = tmp_path / "stage"
+    stage.mkdir()
+    job = ExportJob(tmp_path, {}, path, proto, get_meta(proto), Precision(weights=8, activations=8), "armv7")
+    ncnn_backend.build(job, stage)
+    cfg = json.loads((stage / "ncnn.json").read_text())
+    assert cfg["int8"]["layers"] == 54 and cfg["int8"]["float_layers"] == []
+    for blob in _int8_blobs(stage).values():
+        for s in (blob["weight_scales"], blob["input_scale"]):
+            assert np.all(np.exp2(np.round(np.log2(s))) == s)  # ncnn's reciprocal of a 2^k scale is 2^-k
+    import ncnn
+
+    net = ncnn.Net()
+    for k, v in cfg["options"].items():
+        setattr(net.opt, k, v)
+    net.load_param(str(stage / "model.ncnn.param"))
+    net.load_model(str(stage / "model.ncnn.bin"))
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    x = rng.uniform(-2, 2, (2, 3, 40, 64)).astype(np.float32)
+    pos, ori = sess.run(["pos", "ori"], {"image": x})
+    for i in range(2):
+        ex = net.create_extractor()
+        ex.input(cfg["input"]["blob"], ncnn.Mat(x[i]))
+        p = np.array(ex.extract(cfg["outputs"]["position"]["blob"])[1])
+        o = np.array(ex.extract(cfg["outputs"]["orientation"]["blob"])[1])
+        assert np.abs(p - pos[i]).max() <= 0.02 * np.abs(pos).max()
+        assert np.abs(o - ori[i]).max() <= 0.02 * np.abs(ori).max()

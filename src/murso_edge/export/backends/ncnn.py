@@ -243,6 +243,9 @@ def read_qdq(proto: onnx.ModelProto, where: str) -> QdqPlan:
 
     # the float twin: folded weights as initializers, activation Q -> DQ pairs bypassed
     rename = {dq_out: src for dq_out, (_, _, src) in act_scale.items()}
+    for k in rename:  # a requantisation chain (Q -> DQ -> Q -> DQ) resolves to the float tensor it started from
+        while rename[k] in rename:
+            rename[k] = rename[rename[k]]
     for n in g.node:
         for i, name in enumerate(n.input):
             if name in rename:
