@@ -343,3 +343,20 @@ def test_ncnn_carries_a_pow2_qat_candidate(tmp_path):
         o = np.array(ex.extract(cfg["outputs"]["orientation"]["blob"])[1])
         assert np.abs(p - pos[i]).max() <= 0.02 * np.abs(pos).max()
         assert np.abs(o - ori[i]).max() <= 0.02 * np.abs(ori).max()
+
+
+def test_weights_with_a_zero_point_are_refused_by_layer(sym_int8):
+    from murso_edge.errors import UserError
+    from murso_edge.export.backends.ncnn import read_qdq
+
+    proto = onnx.load(str(Path(yaml.safe_load(sym_int8.read_text())["output"]) / "model_int8.onnx"))
+    read_qdq(proto, "m.onnx")  # the symmetric candidate maps
+    made_by = {o: n for n in proto.graph.node for o in n.output}
+    conv = next(n for n in proto.graph.node if n.op_type == "Conv" and made_by.get(n.input[1]) is not None)
+    zp_name = made_by[conv.input[1]].input[2]
+    init = next(i for i in proto.graph.initializer if i.name == zp_name)
+    zp = numpy_helper.to_array(init).copy()
+    zp.flat[0] = 1
+    init.CopyFrom(numpy_helper.from_array(zp, zp_name))
+    with pytest.raises(UserError, match=r"features\.1\.conv\.0\.0: weights are not symmetric int8 \(zero point"):
+        read_qdq(proto, "m.onnx")

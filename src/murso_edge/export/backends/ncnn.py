@@ -96,7 +96,6 @@ class QdqPlan:
 
     float_graph: onnx.ModelProto
     quantized: dict[str, QuantizedLayer] = field(default_factory=dict)  # by float weight digest
-    float_layers: list[str] = field(default_factory=list)
     float_weights: dict[str, str] = field(default_factory=dict)  # weight digest -> ONNX node name (every layer)
     outputs: dict[str, str] = field(default_factory=dict)  # ONNX node name -> graph output it ends in
     modules: dict[str, str] = field(default_factory=dict)  # ONNX node name -> torch module path
@@ -211,7 +210,6 @@ def read_qdq(proto: onnx.ModelProto, where: str) -> QdqPlan:
         mod = plan.modules[n.name] = module_path(n)
         x = n.input[0]
         if w_name not in const_codes or x not in act_scale:  # a float layer (keep_float), or weight-only int8
-            plan.float_layers.append(mod)
             continue
         codes, ws, wz, waxis = const_codes[w_name]
         if codes.dtype != np.int8 or np.any(wz != 0):
