@@ -360,3 +360,16 @@ def test_weights_with_a_zero_point_are_refused_by_layer(sym_int8):
     init.CopyFrom(numpy_helper.from_array(zp, zp_name))
     with pytest.raises(UserError, match=r"features\.1\.conv\.0\.0: weights are not symmetric int8 \(zero point"):
         read_qdq(proto, "m.onnx")
+
+
+@needs_ncnn
+def test_a_signed_ncnn_bundle_verifies_with_the_public_key_and_refuses_another(bundles, sym_int8, tmp_path):
+    pytest.importorskip("cryptography")
+    for k in ("k", "other"):
+        assert runner.invoke(app, ["keygen", "--out", str(tmp_path / k)]).exit_code == 0
+    r = _export(sym_int8, tmp_path / "b", "--backend", "ncnn", "--sign-key", str(tmp_path / "k"))
+    assert r.exit_code == 0, r.output
+    man = board.verify_bundle(tmp_path / "b", key=board.read_public_key(tmp_path / "k.pub"))
+    assert man["signature"]["algorithm"] == "ed25519" and man["backend"] == "ncnn"
+    with pytest.raises(board.BundleError):
+        board.verify_bundle(tmp_path / "b", key=board.read_public_key(tmp_path / "other.pub"))
