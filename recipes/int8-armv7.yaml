@@ -2,6 +2,9 @@
 # symmetric int8 activations, ncnn's convention, so that the ncnn artifact carries exactly this candidate's integers
 # and scales (export/backends/ncnn.py refuses an asymmetric uint8 candidate). Weights per output channel, int8
 # symmetric, as in int8.yaml; the stem conv stays float (and stays fp32 in the ncnn model).
+# Measured on the 2000 test images (onnxruntime): ESA 0.24351, +0.35 % (paired SE 0.41 %) vs the float model's
+# 0.24267; int8.yaml's uint8 candidate scores 0.24292 on the same images, this one +0.24 % (paired SE 0.55 %) of it
+# (benchmarks/paired_esa.py). Through ncnn on x86: 0.24445, +0.39 % (0.32 %) of onnxruntime (docs/deploy.md).
 #   murso-edge quantize --recipe recipes/int8-armv7.yaml
 #   murso-edge export --recipe recipes/int8-armv7.yaml --backend ncnn --arch armv7 --out bundle-armv7
 format_version: 2
