@@ -594,6 +594,12 @@ def export(
     for name, f in man["files"].items():
         t.add_row(name, f"{f['bytes']:,}", f["sha256"][:16] + "...")
     console.print(t)
+    if man.get("runtime") == "murso-run" and not man.get("runtime_file"):
+        console.print(
+            f"no murso-run built for {man.get('arch') or 'an arch'} yet, so the bundle holds none: "
+            f"`murso-edge build-runner --arch {man.get('arch') or 'armv7'}`, then export again",
+            soft_wrap=True,
+        )
     if "signature" in man:
         console.print(_signed_line(man["signature"]["public_key_sha256"], man["bundle_digest"]), soft_wrap=True)
 

@@ -19,11 +19,12 @@ from typing import Any
 
 import onnx
 
+from murso_edge.deploy_targets import ARCHES
+from murso_edge.deploy_targets import BACKENDS as DEPLOY_TABLE
 from murso_edge.errors import UserError
 from murso_edge.model.checkpoint import CheckpointMeta
 from murso_edge.precision import Precision
 
-ARCHES = ("armv7", "aarch64", "x86_64")
 DEFAULT_BACKEND = "onnxruntime"
 
 
@@ -41,10 +42,10 @@ BACKENDS: dict[str, BackendInfo] = {
     "onnxruntime": BackendInfo(
         "onnxruntime",
         "murso_edge.export.backends.onnxruntime",
-        ("aarch64", "x86_64"),
+        DEPLOY_TABLE["onnxruntime"].arches,  # one table of what builds where: murso_edge.deploy_targets
         "the registry has no armv7 wheel of onnxruntime; deploy a Cortex-A9 with --backend ncnn",
     ),
-    "ncnn": BackendInfo("ncnn", "murso_edge.export.backends.ncnn", ARCHES, ""),
+    "ncnn": BackendInfo("ncnn", "murso_edge.export.backends.ncnn", DEPLOY_TABLE["ncnn"].arches, ""),
 }
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import struct
 import subprocess
 import tempfile
@@ -402,6 +403,26 @@ def pnnx_convert(float_onnx: Path, shape: tuple[int, int, int, int], work: Path)
     return param.read_text(), binf.read_bytes()
 
 
+RUNNER_FILE = "murso-run"
+
+
+def _copy_runner(arch: str | None, stage: Path) -> str | None:
+    """Put the board program built for ``arch`` (``murso-edge build-runner --arch A``) into the bundle, hashed with
+    the rest, so that what is copied to the board is one folder; ``None`` when none is built (or no arch named):
+    the bundle then runs through the ncnn wheel on a host and the CLI says how to add the program."""
+    if arch is None:
+        return None
+    from murso_edge.runner_build import runner_binary
+
+    binary = runner_binary(arch)
+    if binary is None:
+        return None
+    dst = stage / RUNNER_FILE
+    shutil.copyfile(binary, dst)
+    dst.chmod(0o755)
+    return RUNNER_FILE
+
+
 def build(job: ExportJob, stage: Path) -> BackendFiles:
     where = str(job.artifact)
     plan = read_qdq(job.proto, where)
@@ -473,12 +494,14 @@ def build(job: ExportJob, stage: Path) -> BackendFiles:
         "layers": record,
     }
     (stage / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+    runner = _copy_runner(job.arch, stage)
     return BackendFiles(
         manifest={
             "model": PARAM,
             "weights": BIN,
             "backend_config": CONFIG,
             "runtime": "murso-run",
+            "runtime_file": runner,
             "inputs": {inputs[0].tops[0]: [3, pre.input_height, pre.input_width]},
             "outputs": {v["blob"]: [v["length"]] for v in outputs.values()},
         },

@@ -51,6 +51,9 @@ class NcnnPosePredictor:
         for k, v in self.config["options"].items():
             setattr(self.net.opt, k, v)
         self.net.opt.num_threads = threads
+        # as murso-run's x86 build: ncnn's packed x86 int8 kernels dequantize with an approximate reciprocal
+        # (_mm_rcp_ps), its ARM kernels divide; unpacked, x86 divides too, so the host measures the boards' numbers
+        self.net.opt.use_packing_layout = False
         if self.net.load_param_mem(param) != 0:
             raise UserError(f"{bundle}: ncnn cannot parse {self.config['param']}")
         self.net.load_model_mem(weights)  # the wheel returns nothing here; a short bin fails at the first extract
