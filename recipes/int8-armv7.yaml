@@ -17,6 +17,7 @@ eval:
   data: synthetic
   split: test              # seed 3: never used in training or validation
   n: 2000
+  shift: [{include: eval-sets/shift-synthetic.yaml, n: 200}]   # the four shifted sets (docs/robustness.md)
 calibration: calibration/synthetic-256.yaml
 stages:
   - kind: fold_bn
