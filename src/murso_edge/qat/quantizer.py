@@ -49,8 +49,8 @@ POOL_OPS = {aten.adaptive_avg_pool2d.default, aten.mean.dim}
 PASS_OPS = {aten.flatten.using_ints, aten.view.default, aten.reshape.default, aten.dropout.default}
 
 
-def activation_spec(scheme: QatScheme) -> QuantizationSpec:
-    qmin, qmax = scheme.act_range
+def activation_spec(scheme: QatScheme, qrange: tuple[int, int] | None = None) -> QuantizationSpec:
+    qmin, qmax = qrange or scheme.act_range
     sym = scheme.activations == "int8"
     fq = LearnedScaleFakeQuantize if scheme.learn_scales in ("activations", "all") else FakeQuantize
     ctr = fq.with_args(
@@ -69,7 +69,8 @@ def activation_spec(scheme: QatScheme) -> QuantizationSpec:
     )
 
 
-def weight_spec(scheme: QatScheme) -> QuantizationSpec:
+def weight_spec(scheme: QatScheme, qrange: tuple[int, int] = (-127, 127)) -> QuantizationSpec:
+    qmin, qmax = qrange
     per_channel = scheme.weights == "per_channel"
     qscheme = torch.per_channel_symmetric if per_channel else torch.per_tensor_symmetric
     obs = PerChannelWeightObserver if per_channel else WeightObserver
@@ -77,8 +78,8 @@ def weight_spec(scheme: QatScheme) -> QuantizationSpec:
     fq = LearnedScaleFakeQuantize if scheme.learn_scales == "all" else FakeQuantize
     ctr = fq.with_args(
         observer=partial(obs, pow2=scheme.pow2, pow2_rounding=scheme.pow2_rounding),
-        quant_min=-127,
-        quant_max=127,
+        quant_min=qmin,
+        quant_max=qmax,
         dtype=torch.int8,
         qscheme=qscheme,
         **kwargs,
@@ -86,8 +87,8 @@ def weight_spec(scheme: QatScheme) -> QuantizationSpec:
     return QuantizationSpec(
         dtype=torch.int8,
         observer_or_fake_quant_ctr=ctr,
-        quant_min=-127,
-        quant_max=127,
+        quant_min=qmin,
+        quant_max=qmax,
         qscheme=qscheme,
         ch_axis=0 if per_channel else None,
     )
@@ -156,13 +157,23 @@ class MursoQuantizer(Quantizer):
         self.weight = weight_spec(scheme)
         self.quantized: list[str] = []
         self.float_layers: list[str] = []
+        self.bits: dict[str, tuple[int, int]] = {}  # quantized layer -> (weight bits, input bits)
+        self._narrow: dict[tuple[str, tuple[int, int]], QuantizationSpec] = {}
+
+    def _spec(self, what: str, qrange: tuple[int, int]) -> QuantizationSpec:
+        """One spec object per (kind, range), so layers of equal bits share their fake quantizer's class."""
+        key = (what, qrange)
+        if key not in self._narrow:
+            make = weight_spec if what == "weight" else activation_spec
+            self._narrow[key] = make(self.scheme, qrange)
+        return self._narrow[key]
 
     def _keep_float(self, node: Node) -> bool:
         path = module_path(node)
         return any(fnmatch.fnmatchcase(path, p) for p in self.scheme.keep_float)
 
     def annotate(self, model: GraphModule) -> GraphModule:
-        self.quantized, self.float_layers = [], []
+        self.quantized, self.float_layers, self.bits = [], [], {}
         for node in model.graph.nodes:
             if node.op != "call_function" or _annotated(node):
                 continue
@@ -192,7 +203,10 @@ class MursoQuantizer(Quantizer):
             return
         x, w = node.args[0], node.args[1]
         b = node.args[2] if len(node.args) > 2 else None
-        inputs: dict = {x: self.act, w: self.weight}
+        bits = self.scheme.bits_of(path)
+        act = self.act if bits[1] == 8 else self._spec("act", self.scheme.input_range(path))
+        weight = self.weight if bits[0] == 8 else self._spec("weight", self.scheme.weight_range(path))
+        inputs: dict = {x: act, w: weight}
         if isinstance(b, Node):
             inputs[b] = bias_spec(self.scheme, x, w, node)
         is_linear = node.target in LINEAR_OPS
@@ -212,6 +226,7 @@ class MursoQuantizer(Quantizer):
         if len(chain) > 1:
             _mark(chain[-1], None, out)
         self.quantized.append(path)
+        self.bits[path] = bits
 
     def validate(self, model: GraphModule) -> None:
         """Every Conv/Linear is either int8 or listed in ``keep_float``; a pattern that matches nothing is an error."""
@@ -222,3 +237,7 @@ class MursoQuantizer(Quantizer):
         for pat in self.scheme.keep_float:
             if not any(fnmatch.fnmatchcase(p, pat) for p in self.float_layers):
                 raise UserError(f"qat scheme.keep_float: pattern {pat!r} matches no Conv/Linear layer")
+        for what in ("weight_bits", "input_bits"):
+            for pat in getattr(self.scheme, what):
+                if not any(fnmatch.fnmatchcase(p, pat) for p in self.quantized):
+                    raise UserError(f"qat scheme.{what}: pattern {pat!r} matches no quantized Conv/Linear layer")

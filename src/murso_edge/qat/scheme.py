@@ -10,12 +10,16 @@ Three schemes matter for this toolkit's targets (docs/qat.md):
 
 from __future__ import annotations
 
+import fnmatch
 from typing import Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, model_validator
 
 from murso_edge.compress.pow2 import Pow2Rounding  # the PTQ rewrite's rules (numpy/onnx: no torchao to import)
+
+WEIGHT_BITS = frozenset({2, 3, 4, 8})
+INPUT_BITS = frozenset({4, 8})
 
 
 class QatScheme(BaseModel):
@@ -32,6 +36,11 @@ class QatScheme(BaseModel):
     # activations: every activation scale learned in log2 from its calibrated value (qat/learned.py, TQT); all:
     # the per-tensor weight scales too (from the weights' own scale); off: the observers' ranges (moving average)
     learn_scales: Literal["off", "activations", "all"] = "off"
+    # below 8 bits (issue 26): module-path globs -> weight bits in {2, 3, 4, 8} (symmetric, narrow range
+    # [-(2^(b-1)-1), 2^(b-1)-1] in the int8 container) and -> bits of the layer's *input* activation in {4, 8}
+    # (the dtype's range cut to 2^b codes). The first matching pattern wins; unmatched layers stay 8 bits.
+    weight_bits: dict[str, int] = {}
+    input_bits: dict[str, int] = {}
 
     @model_validator(mode="after")
     def _check(self) -> QatScheme:
@@ -41,7 +50,33 @@ class QatScheme(BaseModel):
             raise ValueError("learn_scales: all learns one scale per weight tensor: it needs per_tensor weights")
         if self.pow2_rounding != "up" and not self.pow2:
             raise ValueError("pow2_rounding is set but pow2 is not: set pow2: true")
+        tables = (("weight_bits", self.weight_bits, WEIGHT_BITS), ("input_bits", self.input_bits, INPUT_BITS))
+        for what, table, allowed in tables:
+            for pattern, bits in table.items():
+                if isinstance(bits, bool) or bits not in allowed:
+                    raise ValueError(f"{what}.{pattern}: {bits!r} bits is not one of {sorted(allowed)}")
         return self
+
+    def bits_of(self, path: str) -> tuple[int, int]:
+        """(weight bits, input activation bits) of the layer at module ``path``."""
+        w = next((b for p, b in self.weight_bits.items() if fnmatch.fnmatchcase(path, p)), 8)
+        a = next((b for p, b in self.input_bits.items() if fnmatch.fnmatchcase(path, p)), 8)
+        return w, a
+
+    def weight_range(self, path: str) -> tuple[int, int]:
+        """The codes a layer's weights may take: symmetric and narrow (zero point 0, -q_max..q_max), so b bits
+        give 2^b - 1 levels: ternary at 2 bits, [-127, 127] at 8 as before."""
+        q = 2 ** (self.bits_of(path)[0] - 1) - 1
+        return -q, q
+
+    def input_range(self, path: str) -> tuple[int, int]:
+        """The codes a layer's input activation may take: the dtype's range at 8 bits (where QuantizeLinear
+        saturates), 2^b codes at b < 8 (uint: 0..2^b-1; int: -2^(b-1)..2^(b-1)-1), which the artifact enforces
+        with a Clip between QuantizeLinear and DequantizeLinear (QCDQ)."""
+        bits = self.bits_of(path)[1]
+        if bits == 8:
+            return self.act_range
+        return (0, 2**bits - 1) if self.activations == "uint8" else (-(2 ** (bits - 1)), 2 ** (bits - 1) - 1)
 
     @property
     def act_dtype(self) -> torch.dtype:
@@ -69,4 +104,6 @@ class QatScheme(BaseModel):
             "keep_float": list(self.keep_float),
             "float_head_outputs": self.float_head_outputs,
             "learn_scales": self.learn_scales,
+            **({"weight_bits": dict(self.weight_bits)} if self.weight_bits else {}),
+            **({"input_bits": dict(self.input_bits)} if self.input_bits else {}),
         }
