@@ -9,6 +9,7 @@ ocm_bytes: 262144       # on-chip memory, 256 KiB
 ddr_bytes: 2147483648
 model_ddr_share: 0.25        # share of DDR the flight software grants the pose network (a default: set yours)
 simd: "NEON (no sdot)"
+bram_bytes: 950000      # PL block RAM, 0.95 MB as issue 26 states it (budget name: bram)
 throughput:
   fp32_gmacs: 2.27
   int8_gmacs: 3.632

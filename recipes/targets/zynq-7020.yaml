@@ -9,6 +9,7 @@ ocm_bytes: 262144       # on-chip memory, 256 KiB
 ddr_bytes: 536870912
 model_ddr_share: 0.25        # share of DDR the flight software grants the pose network (a default: set yours)
 simd: "NEON (no int8 dot product)"
+bram_bytes: 600000      # PL block RAM, 0.6 MB as issue 26 states it (budget name: bram)
 throughput:
   fp32_gmacs: 1.13
   int8_gmacs: 1.808

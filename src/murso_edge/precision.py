@@ -27,6 +27,7 @@ class Precision:
     activations: int | None = None
     pow2_scales: bool = False
     layers: tuple[tuple[str, int | None], ...] = ()
+    input_layers: tuple[tuple[str, int], ...] = ()
 
     def __post_init__(self) -> None:
         for what, bits in (("weights", self.weights), ("activations", self.activations)):
@@ -45,6 +46,15 @@ class Precision:
         if len({p for p, _ in layers}) != len(layers):
             raise ValueError("layers: a layer pattern is listed twice")
         object.__setattr__(self, "layers", tuple(sorted(layers)))
+        inputs = []
+        for item in self.input_layers:
+            ok = isinstance(item, (tuple, list)) and len(item) == 2 and isinstance(item[0], str)
+            if not ok or isinstance(item[1], bool) or not isinstance(item[1], int) or item[1] not in BITS:
+                raise ValueError(f"input_layers: {item!r} is not a (layer, integer bits) pair")
+            inputs.append((item[0], item[1]))
+        if inputs and self.activations is None:
+            raise ValueError("input_layers: a model with float activations has no input bits to vary")
+        object.__setattr__(self, "input_layers", tuple(sorted(inputs)))
 
     @property
     def quantized(self) -> bool:
@@ -63,7 +73,7 @@ class Precision:
         float layers allowed), ``w8a32`` (weights and activations differ), ``mixed`` (per-layer integer bits)."""
         if not self.quantized:
             return "fp32"
-        if any(b is not None and b != self.weights for _, b in self.layers):
+        if any(b is not None and b != self.weights for _, b in self.layers) or self.input_layers:
             return "mixed"
         if self.weights == self.activations:
             return f"int{self.weights}"
@@ -82,6 +92,7 @@ class Precision:
             "activations_bits": self.activations,
             "pow2_scales": self.pow2_scales,
             "layers": {p: b for p, b in self.layers},
+            **({"input_layers": {p: b for p, b in self.input_layers}} if self.input_layers else {}),
         }
 
     @classmethod
@@ -89,14 +100,15 @@ class Precision:
         """Inverse of :meth:`record`; ValueError naming the field for anything else (reports are untrusted)."""
         if not isinstance(rec, dict):
             raise ValueError("expected a mapping")
-        unknown = set(rec) - {"name", "weights_bits", "activations_bits", "pow2_scales", "layers"}
+        unknown = set(rec) - {"name", "weights_bits", "activations_bits", "pow2_scales", "layers", "input_layers"}
         if unknown:
             raise ValueError(f"unknown key {sorted(unknown)[0]!r}")
-        layers = rec.get("layers", {})
+        layers, inputs = rec.get("layers", {}), rec.get("input_layers", {})
         pow2 = rec.get("pow2_scales", False)
-        if not isinstance(layers, dict) or not isinstance(pow2, bool):
-            raise ValueError("layers must be a mapping and pow2_scales a boolean")
-        p = cls(rec.get("weights_bits"), rec.get("activations_bits"), pow2, tuple(layers.items()))
+        if not isinstance(layers, dict) or not isinstance(inputs, dict) or not isinstance(pow2, bool):
+            raise ValueError("layers and input_layers must be mappings and pow2_scales a boolean")
+        p = cls(rec.get("weights_bits"), rec.get("activations_bits"), pow2, tuple(layers.items()),
+                tuple(inputs.items()))  # fmt: skip
         if "name" in rec and rec["name"] != p.name:
             raise ValueError(f"name {rec['name']!r} does not describe these numerics ({p.name!r})")
         return p

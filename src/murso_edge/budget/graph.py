@@ -103,6 +103,7 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
     alias: dict[str, str] = {}
     quantized_acts: set[str] = set()
     dq_weight: dict[str, tuple[str, str, str | None]] = {}  # DQ output -> (int weight, scale, zero point)
+    packed_bits: dict[str, int] = {}  # QCDQ weights (issue 26): constant -> bits it is stored at, packed
     for n in g.node:
         if n.op_type in FUSED_ACTIVATIONS and len(idx.users(n.input[0])) == 1:
             # runtimes fuse ReLU/Clip into the producing conv: no separate tensor is stored
@@ -111,11 +112,16 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
             alias[n.output[0]] = alias.get(n.input[0], n.input[0])
         elif n.op_type == "DequantizeLinear":
             src = n.input[0]
+            zp = n.input[2] if len(n.input) > 2 else None
             if src in consts or alias.get(src, src) in consts:
-                dq_weight[n.output[0]] = (alias.get(src, src), n.input[1], n.input[2] if len(n.input) > 2 else None)
+                dq_weight[n.output[0]] = (alias.get(src, src), n.input[1], zp)
             else:
-                p = producer.get(src)
-                if p is not None and p.op_type == "QuantizeLinear":
+                p = producer.get(alias.get(src, src))  # through a QCDQ Clip between Q and DQ (aliased above)
+                bits = qcdq_bits(idx, n)
+                if p is not None and p.op_type == "QuantizeLinear" and bits and p.input[0] in consts:
+                    dq_weight[n.output[0]] = (p.input[0], n.input[1], zp)  # float container, stored at `bits`
+                    packed_bits[p.input[0]] = bits
+                elif p is not None and p.op_type == "QuantizeLinear":
                     real = alias.get(p.input[0], p.input[0])
                     alias[n.output[0]] = real
                     quantized_acts.add(real)
@@ -136,7 +142,8 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
         name = resolve(name)
         if name in dq_weight:
             w, s, z = dq_weight[name]
-            nbytes = consts[w].nbytes + consts[resolve(s)].nbytes + (consts[resolve(z)].nbytes if z else 0)
+            wbytes = -(-consts[w].size * packed_bits[w] // 8) if w in packed_bits else consts[w].nbytes
+            nbytes = wbytes + consts[resolve(s)].nbytes + (consts[resolve(z)].nbytes if z else 0)
             return int(consts[w].size), int(nbytes), True
         if name in consts:
             return int(consts[name].size), int(consts[name].nbytes), False
@@ -185,6 +192,19 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
         compute, resolve, set(consts) | set(dq_weight), act_bytes, [o.name for o in g.output], first_in
     )
     return rep
+
+
+def qcdq_bits(idx: GraphIndex, dq: onnx.NodeProto) -> int | None:
+    """Bit width of a ``QuantizeLinear -> Clip(lo, hi) -> DequantizeLinear`` chain ending in ``dq`` (qonnx's
+    QCDQ rule: ceil(log2(hi - lo + 1))), None for any other producer."""
+    clip = idx.producer.get(dq.input[0])
+    if clip is None or clip.op_type != "Clip" or len(clip.input) < 3:
+        return None
+    q = idx.producer.get(clip.input[0])
+    lo, hi = idx.const(clip.input[1]), idx.const(clip.input[2])
+    if q is None or q.op_type != "QuantizeLinear" or lo is None or hi is None or lo.size != 1 or hi.size != 1:
+        return None
+    return int(np.ceil(np.log2(int(hi) - int(lo) + 1)))
 
 
 def _macs(n: onnx.NodeProto, out_shape: tuple[int, ...], w: np.ndarray | None) -> int:

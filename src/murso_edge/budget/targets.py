@@ -50,6 +50,7 @@ class TargetProfile(BaseModel):
     ddr_bytes: int = Field(gt=0)
     model_ddr_share: float = Field(gt=0, le=1)  # fraction of DDR the flight software grants the model
     simd: str = ""
+    bram_bytes: int | None = Field(None, gt=0)  # on-chip RAM of the programmable logic (FPGA parts), issue 26
     throughput: Throughput
     sources: str = ""
 
@@ -77,6 +78,7 @@ class TargetProfile(BaseModel):
             "ocm": self.ocm_bytes,
             "ddr": self.ddr_bytes,
             "model_memory": self.model_memory_bytes,
+            **({"bram": self.bram_bytes} if self.bram_bytes else {}),
         }
         if field not in table:
             raise UserError(f"unknown memory name {field!r} (expected one of {', '.join(table)})")

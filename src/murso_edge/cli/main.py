@@ -332,6 +332,21 @@ def quantize(
 app.command("compress", help="Alias of quantize: run a recipe's stages.")(quantize)
 
 
+@app.command()
+@user_errors
+def sensitivity(
+    recipe: Path = typer.Option(..., "--recipe", help="Recipe YAML: its model; its mixed_precision stage's settings."),
+    out: Path | None = typer.Option(None, "--out", help="Folder for sensitivity.json/.md (default <output>/)."),
+    plot: Path | None = typer.Option(None, "--plot", help="Also draw the table (docs/sensitivity.png)."),
+    n: int | None = typer.Option(None, "--n", min=8, help="Validation images (default: the stage's, 256)."),
+) -> None:
+    """One layer at a time below 8 bits (weights 4/3/2, input activation 4), the ESA change on validation images."""
+    from murso_edge.mixed.run import sensitivity_of_recipe
+
+    for path in sensitivity_of_recipe(recipe, out, plot, n):
+        console.print(f"wrote {path}")
+
+
 @app.command("calib-list")
 @user_errors
 def calib_list(

@@ -26,6 +26,7 @@ BUILTIN_MODULES = (
     "murso_edge.train.finetune",
     "murso_edge.prune.stage",
     "murso_edge.qat.stage",
+    "murso_edge.mixed.stage",  # issue 26: mixed_precision
 )
 
 

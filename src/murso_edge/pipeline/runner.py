@@ -22,6 +22,7 @@ import torch
 
 from murso_edge.compress.calibration import CalibrationSet
 from murso_edge.config import load_config
+from murso_edge.budget.graph import analyse
 from murso_edge.data.sources import open_dataset
 from murso_edge.distributed import join_process_group
 from murso_edge.errors import UserError
@@ -202,6 +203,8 @@ def _run_in(
             "file": c.path.name,
             **file_record(c.path),
             "param_bytes": initializer_bytes(proto),
+            # at the bits the weights really take (QCDQ: ceil(n * bits / 8)), as the gate counts them (issue 26)
+            "param_bytes_packed": analyse(proto).param_bytes,
             "metrics": m,
             "degradation": degradation(m, baseline, scores.get(str(c.path)), base_scores),
             "latency_ms": timings[c.name]["median_ms"],

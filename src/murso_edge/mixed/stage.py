@@ -1,0 +1,221 @@
+"""The ``mixed_precision`` stage: per-layer weight bits in {2, 3, 4, 8} (and input activations in {4, 8}) chosen from
+measured sensitivity under a packed-bytes budget and/or an ESA limit, then recovered with the QAT stage's engine
+(torchao PT2E, narrow ``quant_min``/``quant_max``, distillation from the float baseline) and written as QCDQ ONNX.
+
+1. Sensitivity (``murso_edge.sensitivity``) of the model this stage receives (after ``prune_bins`` / ``low_rank``
+   when the recipe runs them first), on validation images, or read from ``sensitivity_file`` (the output of
+   ``murso-edge sensitivity`` on the same model: its layers must be this model's).
+2. Greedy choice (``mixed.select``): lower the layer with the least predicted ESA per byte saved, until the
+   packed parameter bytes fit ``param_bytes``; without a budget, while the predicted change stays <= max_esa_rel.
+3. QAT with the chosen bits (``qat.stage.train_qat`` with ``scheme.weight_bits`` / ``input_bits`` set), export
+   (``qat.qcdq.export_qcdq``).
+4. Accuracy control (``accuracy_control``, with ``max_esa_rel``): the fake-quantized model's ESA change on the
+   sensitivity images (validation, never the test images) is measured; while it exceeds ``max_esa_rel``, the
+   lowered layers with the highest measured sensitivity are raised one step and QAT runs again, at most
+   ``rounds`` times. When the limit still does not hold, the stage says so in one line and the report's
+   ``details.accuracy_control.met`` is false.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from murso_edge.errors import UserError
+from murso_edge.export.artifacts import artifact_filename
+from murso_edge.pipeline.base import Candidate, ModelShape, SettingError, StageContext, StageOutcome
+from murso_edge.pipeline.registry import register_stage
+from murso_edge.precision import Precision
+from murso_edge.progress import say
+from murso_edge.qat.scheme import INPUT_BITS, WEIGHT_BITS
+from murso_edge.qat.stage import QatSettings
+from murso_edge.sensitivity import SensitivitySettings
+
+
+class AccuracyControl(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    rounds: int = Field(2, ge=1)  # QAT runs after the first, each raising ``raise_per_round`` layers one step
+    raise_per_round: int = Field(2, ge=1)
+
+
+class MixedPrecisionSettings(QatSettings):
+    """A ``qat`` stage whose per-layer bits are searched: ``param_bytes`` (a number, or a memory of the target
+    profile named ``target.memory``, e.g. ``zu3eg.bram``) and/or ``max_esa_rel``."""
+
+    default_candidate = "mixed"
+
+    kind: Literal["mixed_precision"] = "mixed_precision"
+    max_esa_rel: float | None = Field(None, gt=0)
+    param_bytes: int | str | None = None
+    weight_choices: list[int] = [8, 4, 3, 2]
+    input_choices: list[int] = [8, 4]
+    keep_8bit: list[str] = []  # layer patterns never lowered
+    # a layer's input activation goes to 4 bits when its measured 4-bit sensitivity score is at most this
+    input_4bit_max: float | None = Field(None, ge=0)
+    sensitivity: SensitivitySettings = SensitivitySettings()
+    sensitivity_file: str | None = None
+    accuracy_control: AccuracyControl | None = None
+
+    @model_validator(mode="after")
+    def _check_mixed(self) -> MixedPrecisionSettings:
+        for name, values, allowed in (("weight_choices", self.weight_choices, WEIGHT_BITS),
+                                      ("input_choices", self.input_choices, INPUT_BITS)):  # fmt: skip
+            bad = [b for b in values if isinstance(b, bool) or b not in allowed]
+            if bad or 8 not in values:
+                raise ValueError(f"{name}: {bad or values} (bits must be in {sorted(allowed)}, 8 among them)")
+        if 4 not in self.input_choices and self.input_4bit_max is not None:
+            raise ValueError("input_4bit_max: input_choices does not allow 4 bits")
+        if self.max_esa_rel is None and self.param_bytes is None:
+            raise ValueError("set param_bytes (a budget) and/or max_esa_rel")
+        if self.accuracy_control is not None and self.max_esa_rel is None:
+            raise ValueError("accuracy_control: needs max_esa_rel (the limit it enforces)")
+        if isinstance(self.param_bytes, bool) or (isinstance(self.param_bytes, int) and self.param_bytes <= 0):
+            raise ValueError(f"param_bytes: {self.param_bytes!r} is not a positive number of bytes")
+        if isinstance(self.param_bytes, str) and self.param_bytes.count(".") != 1:
+            raise ValueError(f"param_bytes: {self.param_bytes!r}: expected bytes or target.memory (zu3eg.bram)")
+        if self.scheme.weight_bits or self.scheme.input_bits:
+            raise ValueError("scheme.weight_bits / scheme.input_bits: chosen by this stage; leave them unset")
+        return self
+
+    def layer_patterns(self) -> tuple[str, list[str]]:
+        return "keep_8bit", list(self.keep_8bit)
+
+    def preflight(self, shape: ModelShape) -> ModelShape:
+        self.budget_bytes()  # an unknown target or memory is refused before any stage runs
+        return shape
+
+    def budget_bytes(self) -> int | None:
+        if self.param_bytes is None or isinstance(self.param_bytes, int):
+            return self.param_bytes
+        from murso_edge.budget.targets import load_target
+
+        target, memory = self.param_bytes.split(".")
+        try:
+            return int(load_target(target).memory(memory))
+        except UserError as exc:
+            raise SettingError("param_bytes", str(exc)) from None
+
+
+def _shapes(model: torch.nn.Module, keep_float: list[str]) -> dict[str, tuple[int, int]]:
+    import fnmatch
+
+    out = {}
+    for name, m in model.named_modules():
+        if not isinstance(m, (torch.nn.Conv2d, torch.nn.Linear)):
+            continue
+        if not any(fnmatch.fnmatchcase(name, p) for p in keep_float):
+            out[name] = (int(m.weight.numel()), int(m.weight.shape[0]))
+    return out
+
+
+def _sensitivity(cfg: MixedPrecisionSettings, model, ctx: StageContext):
+    """The sensitivity result (measured here, or read from ``sensitivity_file``) and the images it scored."""
+    from murso_edge.data.sources import open_dataset
+    from murso_edge.sensitivity import load_images, measure
+
+    data = open_dataset("synthetic", cfg.sensitivity.split, ctx.meta, cfg.sensitivity.n, cfg.sensitivity.seed)
+    images = load_images(data, ctx.pre, cfg.sensitivity.n)
+    if cfg.sensitivity_file is None:
+        return measure(model, images, cfg.sensitivity), images
+    path = Path(cfg.sensitivity_file)
+    try:
+        result = json.loads(path.read_text())
+        rows = result["rows"]
+        layers = {r["layer"] for r in rows}
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise UserError(f"{path}: field 'sensitivity_file': not a sensitivity result ({exc})") from None
+    missing = sorted(set(_shapes(model, [])) - layers)
+    if missing:
+        raise UserError(f"{path}: field 'sensitivity_file': no rows for layer {missing[0]!r} of this model")
+    return result, images
+
+
+def _val_change(fq, model, images, batch_size: int) -> dict[str, float]:
+    """ESA change of the fake-quantized model against the float one on the sensitivity (validation) images."""
+    from murso_edge.metrics.esa import esa_score
+    from murso_edge.qat.prepare import deployable_float
+    from murso_edge.sensitivity import paired
+
+    def scores(m) -> np.ndarray:
+        qs, ts = [], []
+        with torch.no_grad():
+            for i in range(0, len(images.x), batch_size):
+                q, t = m.predict(torch.from_numpy(images.x[i : i + batch_size]))
+                qs.append(q.numpy())
+                ts.append(t.numpy())
+        return esa_score(images.q, images.t, np.concatenate(qs), np.concatenate(ts))["per_image"]["score"]
+
+    return paired(scores(deployable_float(model)), scores(fq))
+
+
+def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOutcome:
+    from murso_edge.mixed.select import greedy, minimum_bytes, sensitivity_table
+    from murso_edge.qat.qcdq import export_qcdq
+    from murso_edge.qat.stage import train_qat
+
+    name = ctx.claim_name(cfg.candidate_names()[0])
+    shapes = _shapes(model, cfg.scheme.keep_float)
+    budget = cfg.budget_bytes()
+    floor = minimum_bytes(shapes, cfg.weight_choices, cfg.keep_8bit)
+    if budget is not None and floor > budget:
+        raise UserError(
+            f"field 'param_bytes': {budget:,} B is below what this model needs with every layer at "
+            f"{min(cfg.weight_choices)} bits and keep_8bit/keep_float layers at 8/32 ({floor:,} B)"
+        )
+    result, images = _sensitivity(cfg, model, ctx)
+    table = sensitivity_table(result)
+    plan = greedy(shapes, table, cfg.weight_choices, budget, cfg.max_esa_rel, cfg.keep_8bit, cfg.input_4bit_max)
+    say(f"mixed_precision: {len(plan.weight_bits)} layers below 8 bits, ~{plan.param_bytes:,} B packed, "
+        f"predicted (before QAT) {100 * plan.predicted_esa_rel:+.1f} % ESA")  # fmt: skip
+    rounds: list[dict[str, Any]] = []
+    control = cfg.accuracy_control
+    weight_bits = dict(plan.weight_bits)
+    while True:
+        inputs = {k: v for k, v in plan.input_bits.items() if v != 8}
+        scheme = cfg.scheme.model_copy(update={"weight_bits": weight_bits, "input_bits": inputs})
+        qcfg = QatSettings(**{k: getattr(cfg, k) for k in QatSettings.model_fields if k not in ("kind", "scheme")},
+                           scheme=scheme)  # fmt: skip
+        fq, details = train_qat(qcfg, model, ctx)
+        if not ctx.writes:
+            return StageOutcome(model=model, details=details, changed=False)
+        change = _val_change(fq, model, images, cfg.sensitivity.batch_size) if cfg.max_esa_rel else None
+        rounds.append({"weight_bits": dict(weight_bits), "val": change, "images": details["images"]})
+        met = change is None or change["esa_rel"] <= cfg.max_esa_rel
+        if met or control is None or len(rounds) > control.rounds:
+            break
+        lowered = sorted(weight_bits, key=lambda k: -table.get((k, "weights", weight_bits[k]), 0.0))
+        for k in lowered[: control.raise_per_round]:
+            levels = sorted(set(cfg.weight_choices))
+            up = levels[levels.index(weight_bits[k]) + 1]
+            weight_bits.pop(k) if up == 8 else weight_bits.update({k: up})
+        say(f"mixed_precision: val ESA change {100 * change['esa_rel']:+.2f} % > {100 * cfg.max_esa_rel:.2f} %: "
+            f"raising {', '.join(lowered[: control.raise_per_round])}")  # fmt: skip
+    if cfg.max_esa_rel is not None and not met:
+        say(f"mixed_precision: max_esa_rel {cfg.max_esa_rel} NOT met (validation change "
+            f"{100 * change['esa_rel']:+.2f} % +- {100 * change['esa_rel_se']:.2f} after {len(rounds)} QAT runs)")
+    torch_metrics = ctx.evaluate_torch(fq, f"{name} (torch fake-quant)")
+    path = ctx.stage_dir / artifact_filename(name)
+
+    say(f"mixed_precision: exporting {path.name} (QCDQ: narrowed int8 ranges)")
+    export_qcdq(fq.graph, scheme, list(shapes), replace(ctx.meta, model=model.config), path)
+    precision = Precision(8, 8, cfg.scheme.pow2, tuple(weight_bits.items()) + tuple(
+        (p, None) for p in cfg.scheme.keep_float), tuple(inputs.items()))  # fmt: skip
+    details["mixed"] = {
+        "plan": plan.record(),
+        "sensitivity": {"n_images": result["n_images"], "file": cfg.sensitivity_file,
+                        "reliability": result.get("reliability")},
+        "accuracy_control": {"max_esa_rel": cfg.max_esa_rel, "met": met, "rounds": rounds},
+    }  # fmt: skip
+    scheme_rec = {"engine": "torchao PT2E QAT, QCDQ export (Clip-narrowed int8 containers)", **scheme.describe()}
+    cand = Candidate(name, precision, path, scheme=scheme_rec, torch_metrics=torch_metrics)
+    return StageOutcome(model=model, candidates=[cand], details=details, changed=False)
+
+
+register_stage(MixedPrecisionSettings, run_mixed)
