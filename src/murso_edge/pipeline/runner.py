@@ -20,9 +20,9 @@ import numpy as np
 import onnx
 import torch
 
+from murso_edge.budget.graph import analyse
 from murso_edge.compress.calibration import CalibrationSet
 from murso_edge.config import load_config
-from murso_edge.budget.graph import analyse
 from murso_edge.data.sources import open_dataset
 from murso_edge.distributed import join_process_group
 from murso_edge.errors import UserError
