@@ -180,8 +180,9 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
     while True:
         inputs = {k: v for k, v in plan.input_bits.items() if v != 8}
         scheme = cfg.scheme.model_copy(update={"weight_bits": weight_bits, "input_bits": inputs})
-        qcfg = QatSettings(**{k: getattr(cfg, k) for k in QatSettings.model_fields if k not in ("kind", "scheme")},
-                           scheme=scheme)  # fmt: skip
+        fields = {k: getattr(cfg, k) for k in cfg.model_fields_set if k in QatSettings.model_fields}
+        fields.pop("kind", None)
+        qcfg = QatSettings(**{**fields, "scheme": scheme})
         fq, details = train_qat(qcfg, model, ctx)
         if not ctx.writes:
             return StageOutcome(model=model, details=details, changed=False)

@@ -51,11 +51,12 @@ def clamp_narrow_quantize(gm: torch.fx.GraphModule) -> int:
     return n
 
 
-def weights_to_qcdq(proto: onnx.ModelProto, ranges: dict[str, tuple[int, int]]) -> int:
+def weights_to_qcdq(proto: onnx.ModelProto, ranges: dict[str, tuple[int, int]], full: bool = False) -> int:
     """Rewrite the weight of each Conv/Gemm whose module path has a narrow range in ``ranges`` (path -> (q_min,
     q_max)) from ``int8 -> DequantizeLinear`` to ``float -> QuantizeLinear -> Clip -> DequantizeLinear``. Raises
     when a weight holds codes outside its range (the artifact would not be what the stage trained). Returns how
-    many weights were rewritten."""
+    many weights were rewritten. ``full``: rewrite 8-bit ([-127, 127]) weights too (the QONNX export: qonnx 1.0.0's
+    ``QCDQToQuant`` cannot read a per-channel scale on a lone DequantizeLinear)."""
     g = proto.graph
     idx = GraphIndex(g)
     inits = {i.name: i for i in g.initializer}
@@ -65,7 +66,7 @@ def weights_to_qcdq(proto: onnx.ModelProto, ranges: dict[str, tuple[int, int]]) 
         if node.op_type not in ("Conv", "Gemm"):
             continue
         qrange = ranges.get(module_path(node))
-        if qrange is None or qrange == (-127, 127):
+        if qrange is None or (qrange == (-127, 127) and not full):
             continue
         dq = idx.producer.get(node.input[1])
         if dq is None or dq.op_type != "DequantizeLinear" or dq.input[0] not in inits:

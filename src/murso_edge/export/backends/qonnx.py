@@ -1,0 +1,178 @@
+"""The QONNX deploy backend (FINN's input): a candidate's QCDQ ONNX -> QONNX ``Quant`` nodes through qonnx's own
+``QCDQToQuant``, FINN's constraints checked and named, and the weights' block RAM counted per layer.
+
+Entry point for the export seam: :func:`write_qonnx` ``(candidate_onnx, staging) -> [file names]``, writing
+``model.qonnx.onnx`` and ``finn_check.json`` into ``staging``. Parity is the caller's to assert with
+:func:`execute_qonnx` (qonnx's executor, ``qonnx.core.onnx_exec.execute_onnx``) against onnxruntime on the QCDQ file.
+
+Before the transformation the graph is put in the form qonnx 1.0.0 reads without error:
+- every weight becomes ``float -> QuantizeLinear -> Clip -> DequantizeLinear`` (8-bit ones too, range
+  [-127, 127]): its ``QCDQToQuant`` multiplies a lone per-channel DequantizeLinear's int8 constant by its scale
+  without broadcasting along ``axis`` and fails;
+- an ``axis`` attribute on a per-tensor (scalar-scale) Q/DQ is dropped (same transformation indexes the scale);
+- the batch dimension is fixed to 1 (FINN builds for static shapes; qonnx's executor checks them).
+
+FINN's constraints (what a dataflow build needs from a QONNX graph, checked here, each violation named):
+zero point 0 on every ``Quant`` (a non-zero one refuses the export: exit 2, as issue 26 item 5 asks), a positive
+finite per-tensor or per-channel scale, weight/activation bit widths <= 8 (int32 bias ``Quant`` nodes are noted,
+FINN folds biases into thresholds), and only ops FINN's streamlining knows.
+
+Block RAM (``bram18``): FINN-plus was not installed (its estimates need its own build flow; see docs/mixed-precision.md),
+so the weights' RAM is counted here: each layer's weights held in one memory of width ``PE * SIMD * bits`` and depth
+``weights / (PE * SIMD)`` (fully folded: PE = SIMD = 1), mapped onto Xilinx 18 Kb block RAMs in the aspect ratio
+that needs the fewest: 1x16384, 2x8192, 4x4096, 9x2048, 18x1024, 36x512 (UG573, RAMB18E2 widths).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+
+from murso_edge.errors import UserError
+
+QONNX_FILE = "model.qonnx.onnx"
+CHECK_FILE = "finn_check.json"
+# ops a FINN build flow converts (Quant -> MultiThreshold / weight datatypes; Conv -> Im2Col + MatMul; ...)
+FINN_OPS = {"Quant", "Conv", "Gemm", "MatMul", "Add", "Mul", "Relu", "Reshape", "Flatten", "Transpose",
+            "GlobalAveragePool", "MaxPool", "Identity", "Concat"}  # fmt: skip
+BRAM18_SHAPES = ((1, 16384), (2, 8192), (4, 4096), (9, 2048), (18, 1024), (36, 512))  # (width bits, depth)
+
+
+def bram18(weights: int, bits: int, pe: int = 1, simd: int = 1) -> int:
+    """18 Kb block RAMs for one layer's weights: a memory ``pe * simd * bits`` wide and ``weights / (pe * simd)``
+    deep, in the cheapest RAMB18 aspect ratio (wider memories cascade blocks side by side, deeper ones stack)."""
+    width, depth = pe * simd * bits, math.ceil(weights / (pe * simd))
+    return min(math.ceil(width / w) * math.ceil(depth / d) for w, d in BRAM18_SHAPES)
+
+
+def _zero_points(proto: onnx.ModelProto) -> list[str]:
+    from murso_edge.export.onnx_index import GraphIndex
+
+    idx = GraphIndex(proto.graph)
+    bad = []
+    for n in proto.graph.node:
+        if n.op_type in ("QuantizeLinear", "DequantizeLinear") and len(n.input) > 2 and n.input[2]:
+            zp = idx.const(n.input[2])
+            if zp is not None and np.any(zp != 0):
+                bad.append(n.name or n.output[0])
+    return bad
+
+
+def to_qcdq_everywhere(proto: onnx.ModelProto) -> onnx.ModelProto:
+    """The pre-pass of the module docstring, on a copy: every weight QCDQ, scalar-scale axes dropped, batch 1."""
+    from murso_edge.export.artifacts import module_path
+    from murso_edge.export.onnx_index import GraphIndex
+    from murso_edge.qat.qcdq import weights_to_qcdq
+
+    proto = onnx.ModelProto.FromString(proto.SerializeToString())
+    idx = GraphIndex(proto.graph)
+    ranges = {}
+    for n in proto.graph.node:
+        if n.op_type in ("Conv", "Gemm"):
+            dq = idx.producer.get(n.input[1])
+            if dq is not None and dq.op_type == "DequantizeLinear" and dq.input[0] in idx.initializers:
+                ranges[module_path(n)] = (-127, 127)
+    weights_to_qcdq(proto, ranges, full=True)
+    idx = GraphIndex(proto.graph)
+    for n in proto.graph.node:
+        if n.op_type in ("QuantizeLinear", "DequantizeLinear"):
+            scale = idx.const(n.input[1])
+            axis = [a for a in n.attribute if a.name == "axis"]
+            if axis and scale is not None and scale.size == 1:
+                n.attribute.remove(axis[0])
+    for vi in [*proto.graph.input, *proto.graph.output]:
+        dim = vi.type.tensor_type.shape.dim[0]
+        dim.Clear()
+        dim.dim_value = 1
+    del proto.graph.value_info[:]
+    return proto
+
+
+def to_qonnx(proto: onnx.ModelProto):
+    """A qonnx ``ModelWrapper`` of the QCDQ graph after ``QCDQToQuant`` (shapes inferred)."""
+    from qonnx.core.modelwrapper import ModelWrapper
+    from qonnx.transformation.infer_shapes import InferShapes
+    from qonnx.transformation.qcdq_to_qonnx import QCDQToQuant
+
+    model = ModelWrapper(to_qcdq_everywhere(proto))
+    model = model.transform(InferShapes())
+    return model.transform(QCDQToQuant())
+
+
+def finn_check(model) -> dict[str, Any]:
+    """FINN's constraints on a QONNX model: violations named (node and rule), per-layer weight bits and BRAM."""
+    violations: list[str] = []
+    notes: list[str] = []
+    quant_of: dict[str, tuple[int, bool]] = {}  # Quant output -> (bits, from a constant)
+    inits = {i.name for i in model.graph.initializer}
+    for n in model.graph.node:
+        if n.op_type != "Quant":
+            continue
+        scale, zp, bits = (model.get_initializer(n.input[i]) for i in (1, 2, 3))
+        bits = int(bits)
+        if zp is None or np.any(zp != 0):
+            violations.append(f"{n.name}: zero point is not 0")
+        if scale is None or not np.all(np.isfinite(scale)) or np.any(scale <= 0):
+            violations.append(f"{n.name}: scale is not positive and finite")
+        elif scale.size > 1 and sum(d > 1 for d in scale.shape) > 1:
+            violations.append(f"{n.name}: scale is neither per-tensor nor per-channel (shape {scale.shape})")
+        if bits > 8:
+            (notes if bits == 32 else violations).append(
+                f"{n.name}: {bits}-bit" + (" (an int32 bias: FINN folds it into thresholds)" if bits == 32 else ""))
+        quant_of[n.output[0]] = (bits, n.input[0] in inits)
+    ops = sorted({n.op_type for n in model.graph.node} - FINN_OPS)
+    for op in ops:
+        names = [n.name for n in model.graph.node if n.op_type == op]
+        violations.append(f"op {op} ({len(names)}x, e.g. {names[0]}): not in FINN's supported set")
+    layers = []
+    for n in model.graph.node:
+        if n.op_type in ("Conv", "Gemm", "MatMul") and n.input[1] in quant_of:
+            bits, _ = quant_of[n.input[1]]
+            w = model.get_initializer(model.find_producer(n.input[1]).input[0])
+            layers.append({"node": n.name, "weights": int(w.size), "weight_bits": bits,
+                           "weight_bits_total": int(w.size) * bits, "bram18": bram18(int(w.size), bits)})  # fmt: skip
+    return {
+        "violations": violations,
+        "notes": notes,
+        "layers": layers,
+        "bram18_total": sum(x["bram18"] for x in layers),
+        "bram18_rules": "PE = SIMD = 1; RAMB18 aspect ratios " + ", ".join(f"{w}x{d}" for w, d in BRAM18_SHAPES),
+        "weight_bits_total": sum(x["weight_bits_total"] for x in layers),
+    }
+
+
+def write_qonnx(candidate_onnx: Path, staging: Path) -> list[str]:
+    """Write ``model.qonnx.onnx`` and ``finn_check.json`` for the QCDQ candidate into ``staging``; returns the file
+    names. A candidate with a non-zero zero point is refused (UserError, exit 2): FINN has no zero points."""
+    from murso_edge.io import atomic_write
+
+    proto = onnx.load(str(candidate_onnx))
+    bad = _zero_points(proto)
+    if bad:
+        raise UserError(
+            f"{candidate_onnx}: field 'zero_point' of {bad[0]} is not 0 ({len(bad)} Q/DQ nodes): FINN needs zero "
+            "points of 0; train with scheme.activations: int8 (symmetric)"
+        )
+    model = to_qonnx(proto)
+    check = finn_check(model)
+    staging.mkdir(parents=True, exist_ok=True)
+    with atomic_write(staging / QONNX_FILE, "wb") as f:
+        f.write(model.model.SerializeToString())
+    with atomic_write(staging / CHECK_FILE) as f:
+        f.write(json.dumps(check, indent=1) + "\n")
+    return [QONNX_FILE, CHECK_FILE]
+
+
+def execute_qonnx(path: Path, x: np.ndarray) -> dict[str, np.ndarray]:
+    """Run a QONNX file with qonnx's own executor, one image at a time (its graph has batch 1)."""
+    from qonnx.core.modelwrapper import ModelWrapper
+    from qonnx.core.onnx_exec import execute_onnx
+
+    model = ModelWrapper(str(path))
+    outs = [execute_onnx(model, {model.graph.input[0].name: x[i : i + 1]}) for i in range(len(x))]
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}

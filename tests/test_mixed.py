@@ -1,0 +1,257 @@
+"""Issue 26: bits below 8 in the artifact (QCDQ), counted packed, searched by sensitivity, exported to QONNX.
+
+References are independent of the code under test: onnxruntime and qonnx's executor against the torch
+fake-quantized graph, byte counts recomputed from the weight tensors with numpy, the greedy choice against an
+exhaustive search, the block-cached sensitivity against plain full forwards.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from murso_edge.budget.graph import analyse
+from murso_edge.errors import UserError
+from murso_edge.export.onnx_index import GraphIndex
+from murso_edge.mixed.select import greedy, layer_bytes
+from murso_edge.precision import Precision
+from murso_edge.qat.prepare import calibrate, freeze_observers, prepare_qat_model
+from murso_edge.qat.qcdq import export_qcdq
+from murso_edge.qat.scheme import QatScheme
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_qat import H, W, _batches, _meta, _tiny_model  # noqa: E402
+
+WEIGHT_BITS = {"features.1.*": 2, "features.5.*": 3, "ori.*": 4}
+INPUT_BITS = {"features.5.conv.0.0": 4, "pos.0": 4}
+
+
+def _scheme(activations: str) -> QatScheme:
+    return QatScheme(weights="per_channel", activations=activations, weight_bits=WEIGHT_BITS, input_bits=INPUT_BITS)
+
+
+@pytest.fixture(scope="module", params=["int8", "uint8"])
+def mixed_artifact(request, tmp_path_factory):
+    """The tiny model with 2-, 3- and 4-bit weights and two 4-bit inputs: prepared, calibrated, frozen, exported."""
+    torch.manual_seed(0)
+    scheme = _scheme(request.param)
+    prepared, quantizer = prepare_qat_model(_tiny_model(), scheme, (H, W))
+    calibrate(prepared, _batches(2))
+    freeze_observers(prepared)
+    path = tmp_path_factory.mktemp(request.param) / "model_mixed.onnx"
+    proto = export_qcdq(prepared, scheme, quantizer.quantized, _meta(), path)
+    return {"scheme": scheme, "prepared": prepared, "quantizer": quantizer, "path": path, "proto": proto,
+            "activations": request.param}  # fmt: skip
+
+
+def _clip_ranges(proto: onnx.ModelProto) -> dict[str, tuple[int, int]]:
+    """Consumer Conv/Gemm name -> (lo, hi) of each Clip between a QuantizeLinear and a DequantizeLinear."""
+    idx = GraphIndex(proto.graph)
+    out = {}
+    for clip in (n for n in proto.graph.node if n.op_type == "Clip"):
+        q = idx.producer.get(clip.input[0])
+        if q is None or q.op_type != "QuantizeLinear":
+            continue
+        (dq,) = idx.users(clip.output[0])
+        assert dq.op_type == "DequantizeLinear"
+        for layer in idx.users(dq.output[0]):
+            slot = "w" if list(layer.input).index(dq.output[0]) == 1 else "x"
+            out[f"{layer.name}:{slot}"] = (int(idx.const(clip.input[1])), int(idx.const(clip.input[2])))
+    return out
+
+
+def test_artifact_carries_the_narrow_ranges_as_clips(mixed_artifact):
+    ranges = _clip_ranges(mixed_artifact["proto"])
+    stem = "/features/features.1/conv/conv.0/conv.0.0/Conv"
+    assert ranges[f"{stem}:w"] == (-1, 1)  # 2 bits: ternary
+    assert ranges["/features/features.5/conv/conv.2/Conv:w"] == (-3, 3)
+    assert ranges["/ori/ori.1/Gemm:w"] == (-7, 7)
+    want_x = (0, 15) if mixed_artifact["activations"] == "uint8" else (-8, 7)
+    assert ranges["/features/features.5/conv/conv.0/conv.0.0/Conv:x"] == want_x
+    assert ranges["/pos/pos.0/Gemm:x"] == want_x
+    weight_clips = {k for k in ranges if k.endswith(":w")}
+    assert len(weight_clips) == 6 and not any("features.2" in k for k in ranges)  # 8-bit layers stay plain QDQ
+
+
+def test_onnxruntime_equals_torch_fake_quant_pose_by_pose(mixed_artifact):
+    """The QCDQ artifact is an exact simulation: onnxruntime and the fake-quantized torch graph compute the same
+    integers, so outputs agree to float32 rounding of the dequantized sums (atol 1e-5 on logits of order 1, the
+    bound test_qat uses for 8 bits). The same graph without its Clips must differ (the Clips are load-bearing)."""
+    x = _batches(1, seed=5, bs=6)[0]
+    with torch.no_grad():
+        f_pos, f_ori = mixed_artifact["prepared"](torch.from_numpy(x))
+    o_pos, o_ori = ort.InferenceSession(str(mixed_artifact["path"]), providers=["CPUExecutionProvider"]).run(
+        ["pos", "ori"], {"image": x}
+    )
+    np.testing.assert_allclose(o_pos, f_pos.numpy(), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(o_ori, f_ori.numpy(), rtol=0, atol=1e-5)
+    # without the activation Clips the 4-bit inputs would saturate at the int8 range instead
+    proto = onnx.ModelProto.FromString(mixed_artifact["proto"].SerializeToString())
+    idx = GraphIndex(proto.graph)
+    for clip in [n for n in proto.graph.node if n.op_type == "Clip"]:
+        q = idx.producer.get(clip.input[0])
+        if q is not None and q.op_type == "QuantizeLinear" and q.input[0] not in idx.initializers:
+            for user in idx.users(clip.output[0]):
+                user.input[0] = clip.input[0]
+            proto.graph.node.remove(clip)
+    big = x * 4  # values beyond the calibrated range clip at 15 (or 7) codes only with the Clip
+    n_pos, _ = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"]).run(
+        ["pos", "ori"], {"image": big}
+    )
+    with torch.no_grad():
+        b_pos, _ = mixed_artifact["prepared"](torch.from_numpy(big))
+    assert np.abs(n_pos - b_pos.numpy()).max() > 1e-3
+
+
+def test_packed_parameter_bytes_count_real_bit_widths(mixed_artifact):
+    """The gate's analysis counts a QCDQ weight at ceil(n * bits / 8) bytes: recomputed here from the float
+    container's size, plus the stored scales, zero points and int32 bias of the layer."""
+    rep = analyse(mixed_artifact["proto"])
+    layers = {x.module: x for x in rep.layers}
+    model = _tiny_model()
+    mods = dict(model.named_modules())
+    for path, bits in (("features.1.conv.0.0", 2), ("features.5.conv.2", 3), ("ori.1", 4), ("features.2.conv.2", 8)):
+        w = mods[path].weight
+        c = w.shape[0]
+        # weights packed; fp32 weight scale + int8 zero point per channel; int32 bias + fp32 scale + int32 zp
+        want = math.ceil(w.numel() * bits / 8) + c * (4 + 1) + c * (4 + 4 + 4)
+        assert layers[path].param_bytes == want, path
+    assert layer_bytes(mods["ori.1"].weight.numel(), mods["ori.1"].weight.shape[0], 4) < layers["ori.1"].param_bytes
+
+
+@pytest.mark.slow  # qonnx executes node by node in Python: ~15 s an image on 2 shared cores
+def test_qonnx_reads_the_bits_and_executes_with_the_same_poses(mixed_artifact, tmp_path):
+    from murso_edge.export.backends.qonnx import QONNX_FILE, execute_qonnx, write_qonnx
+
+    if mixed_artifact["activations"] == "uint8":  # asymmetric activations: refused, zero point named
+        with pytest.raises(UserError, match="field 'zero_point'"):
+            write_qonnx(mixed_artifact["path"], tmp_path)
+        assert not (tmp_path / QONNX_FILE).exists()
+        return
+    files = write_qonnx(mixed_artifact["path"], tmp_path)
+    model = onnx.load(str(tmp_path / QONNX_FILE))
+    inits = {i.name: onnx.numpy_helper.to_array(i) for i in model.graph.initializer}
+    bits = sorted({int(inits[n.input[3]]) for n in model.graph.node if n.op_type == "Quant"})
+    assert bits == [2, 3, 4, 8, 32]  # weights 2/3/4/8, 4- and 8-bit activations, int32 biases
+    assert not any(n.op_type in ("QuantizeLinear", "DequantizeLinear") for n in model.graph.node)
+    x = _batches(1, seed=7, bs=1)[0]
+    got = execute_qonnx(tmp_path / QONNX_FILE, x)
+    want = ort.InferenceSession(str(mixed_artifact["path"]), providers=["CPUExecutionProvider"]).run(
+        ["pos", "ori"], {"image": x}
+    )
+    np.testing.assert_allclose(got["pos"], want[0], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(got["ori"], want[1], rtol=0, atol=1e-5)
+    import json
+
+    check = json.loads((tmp_path / files[1]).read_text())
+    assert not any("zero point" in v for v in check["violations"])
+    assert any("ReduceMean" in v for v in check["violations"])  # the pool is named, not hidden
+
+
+def test_bram18_rules():
+    from murso_edge.export.backends.qonnx import bram18
+
+    assert bram18(16384, 1) == 1 and bram18(16385, 1) == 2
+    assert bram18(4096, 3) == 1  # 3 bits fit the 4x4096 shape
+    assert bram18(4097, 4) == 2
+    assert bram18(512, 36) == 1 and bram18(1000, 8) == 1  # 9x2048
+    assert bram18(288, 2, pe=4, simd=8) == 2  # 64 bits wide: two 36-wide blocks, 9 deep
+
+
+def test_scheme_refuses_bits_outside_the_set_and_patterns_that_match_nothing():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match=r"weight_bits\.features\.\*: 5 bits is not one of \[2, 3, 4, 8\]"):
+        QatScheme(weight_bits={"features.*": 5})
+    with pytest.raises(ValidationError, match=r"input_bits\.pos\.0: 2 bits"):
+        QatScheme(input_bits={"pos.0": 2})
+    with pytest.raises(UserError, match=r"scheme\.weight_bits: pattern 'head\.\*' matches no"):
+        prepare_qat_model(_tiny_model(), QatScheme(weight_bits={"head.*": 3}), (H, W))
+
+
+def test_precision_records_per_layer_bits():
+    p = Precision(8, 8, layers=(("features.1.*", 2), ("ori.1", 4)), input_layers=(("pos.0", 4),))
+    assert p.label == "mixed"
+    rec = p.record()
+    assert rec["layers"] == {"features.1.*": 2, "ori.1": 4} and rec["input_layers"] == {"pos.0": 4}
+    assert Precision.from_record(rec) == p
+    assert Precision(8, 8, input_layers=(("pos.0", 4),)).label == "mixed"
+    with pytest.raises(ValueError, match="input_layers"):
+        Precision(8, None, input_layers=(("pos.0", 4),))
+
+
+def test_greedy_meets_the_budget_at_the_least_predicted_cost():
+    """Three layers, costs chosen so the cheapest-per-byte order differs from the cheapest-per-layer order;
+    the greedy's result is checked against every assignment that fits (exhaustive), within one move's cost."""
+    shapes = {"a": (10000, 10), "b": (40000, 10), "c": (1000, 10)}
+    table = {("a", "weights", 4): 0.01, ("a", "weights", 3): 0.02, ("a", "weights", 2): 0.2,
+             ("b", "weights", 4): 0.02, ("b", "weights", 3): 0.03, ("b", "weights", 2): 0.05,
+             ("c", "weights", 4): 0.001, ("c", "weights", 3): 0.3, ("c", "weights", 2): 0.9}  # fmt: skip
+    budget = 25000
+    plan = greedy(shapes, table, [8, 4, 3, 2], budget, None)
+    assert plan.param_bytes <= budget
+    assert plan.param_bytes == sum(layer_bytes(n, c, plan.weight_bits.get(k, 8)) for k, (n, c) in shapes.items())
+
+    def cost(assign):
+        return sum(0.0 if b == 8 else table[(k, "weights", b)] for k, b in assign.items())
+
+    fits = []
+    for bits in itertools.product([8, 4, 3, 2], repeat=3):
+        assign = dict(zip(shapes, bits, strict=True))
+        if sum(layer_bytes(n, c, assign[k]) for k, (n, c) in shapes.items()) <= budget:
+            fits.append(cost(assign))
+    assert cost({k: plan.weight_bits.get(k, 8) for k in shapes}) <= min(fits) + 0.02
+
+
+def test_budget_below_the_lowest_bits_is_refused(tmp_path):
+    from murso_edge.mixed.select import minimum_bytes
+
+    shapes = {"a": (10000, 10), "b": (40000, 10)}
+    assert minimum_bytes(shapes, [8, 4, 3, 2], ["b"]) == layer_bytes(10000, 10, 2) + layer_bytes(40000, 10, 8)
+
+
+def test_block_cached_sensitivity_equals_full_forwards():
+    from murso_edge.metrics.esa import esa_score
+    from murso_edge.qat.prepare import deployable_float
+    from murso_edge.sensitivity import Images, SensitivitySettings, measure, paired, quantize_weight
+
+    torch.manual_seed(0)
+    model = _tiny_model()
+    rng = np.random.default_rng(0)
+    q = rng.standard_normal((16, 4))
+    images = Images(rng.standard_normal((16, 3, H, W)).astype(np.float32), q / np.linalg.norm(q, axis=1, keepdims=True),
+                    np.tile([0.0, 0.0, 8.0], (16, 1)) + rng.normal(0, 0.3, (16, 3)))  # fmt: skip
+    cfg = SensitivitySettings(n=16, batch_size=8, weight_bits=[2], input_bits=[])
+    layers = ["features.3.conv.1.0", "ori.1"]
+    res = measure(model, images, cfg, layers, progress=False)
+    ref = deployable_float(model)
+    with torch.no_grad():
+        q0, t0 = ref.predict(torch.from_numpy(images.x))
+    base = esa_score(images.q, images.t, q0.numpy(), t0.numpy())["per_image"]["score"]
+    for row, layer in zip(res["rows"], layers, strict=True):
+        m = deployable_float(model)
+        mod = dict(m.named_modules())[layer]
+        with torch.no_grad():
+            mod.weight.copy_(quantize_weight(mod.weight, 2))
+            qq, tt = m.predict(torch.from_numpy(images.x))
+        s = esa_score(images.q, images.t, qq.numpy(), tt.numpy())["per_image"]["score"]
+        assert row["all"]["esa_rel"] == pytest.approx(paired(base, s)["esa_rel"], rel=1e-6, abs=1e-9)
+        assert row["all"]["esa_rel"] != 0.0
+
+
+def test_weight_fake_quant_grid():
+    from murso_edge.sensitivity import quantize_weight
+
+    w = torch.tensor([[0.3, -0.9, 0.1], [2.0, 1.0, -0.4]])
+    got = quantize_weight(w, 3)  # 7 levels: scale max|w| / 3 per row
+    s = torch.tensor([0.3, 2.0 / 3])
+    assert torch.allclose(got, torch.round(w / s[:, None]).clamp(-3, 3) * s[:, None])
+    assert len(torch.unique(quantize_weight(torch.randn(1, 1000), 2))) == 3
