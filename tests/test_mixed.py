@@ -84,7 +84,7 @@ def test_artifact_carries_the_narrow_ranges_as_clips(mixed_artifact):
 def test_onnxruntime_equals_torch_fake_quant_pose_by_pose(mixed_artifact):
     """The QCDQ artifact is an exact simulation: onnxruntime and the fake-quantized torch graph compute the same
     integers, so outputs agree to float32 rounding of the dequantized sums (atol 1e-5 on logits of order 1, the
-    bound test_qat uses for 8 bits). The same graph without its Clips must differ (the Clips are load-bearing)."""
+    bound test_qat uses for 8 bits; measured: 3e-11 on positions, 2e-9 on logits)."""
     x = _batches(1, seed=5, bs=6)[0]
     with torch.no_grad():
         f_pos, f_ori = mixed_artifact["prepared"](torch.from_numpy(x))
@@ -93,38 +93,30 @@ def test_onnxruntime_equals_torch_fake_quant_pose_by_pose(mixed_artifact):
     )
     np.testing.assert_allclose(o_pos, f_pos.numpy(), rtol=0, atol=1e-5)
     np.testing.assert_allclose(o_ori, f_ori.numpy(), rtol=0, atol=1e-5)
-    # without the activation Clips the 4-bit inputs would saturate at the int8 range instead
+    # the 4-bit input really has at most 16 levels in onnxruntime: expose it as an output and count them
     proto = onnx.ModelProto.FromString(mixed_artifact["proto"].SerializeToString())
     idx = GraphIndex(proto.graph)
-    for clip in [n for n in proto.graph.node if n.op_type == "Clip"]:
-        q = idx.producer.get(clip.input[0])
-        if q is not None and q.op_type == "QuantizeLinear" and q.input[0] not in idx.initializers:
-            for user in idx.users(clip.output[0]):
-                user.input[0] = clip.input[0]
-            proto.graph.node.remove(clip)
-    big = x * 4  # values beyond the calibrated range clip at 15 (or 7) codes only with the Clip
-    n_pos, _ = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"]).run(
-        ["pos", "ori"], {"image": big}
-    )
-    with torch.no_grad():
-        b_pos, _ = mixed_artifact["prepared"](torch.from_numpy(big))
-    assert np.abs(n_pos - b_pos.numpy()).max() > 1e-3
+    conv = next(n for n in proto.graph.node if n.name == "/features/features.5/conv/conv.0/conv.0.0/Conv")
+    proto.graph.output.append(onnx.helper.make_tensor_value_info(conv.input[0], onnx.TensorProto.FLOAT, None))
+    levels = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"]).run(
+        [conv.input[0]], {"image": x * 3}
+    )[0]
+    assert 2 < len(np.unique(levels)) <= 16
+    assert idx.producer[conv.input[0]].op_type == "DequantizeLinear"
 
 
 def test_packed_parameter_bytes_count_real_bit_widths(mixed_artifact):
-    """The gate's analysis counts a QCDQ weight at ceil(n * bits / 8) bytes: recomputed here from the float
-    container's size, plus the stored scales, zero points and int32 bias of the layer."""
+    """The gate's analysis counts a QCDQ weight at ceil(n * bits / 8) bytes: recomputed here from the torch
+    weight's size; stored (file) bytes add the int8 zero points and the bias's scale and zero point."""
     rep = analyse(mixed_artifact["proto"])
     layers = {x.module: x for x in rep.layers}
-    model = _tiny_model()
-    mods = dict(model.named_modules())
+    mods = dict(_tiny_model().named_modules())
     for path, bits in (("features.1.conv.0.0", 2), ("features.5.conv.2", 3), ("ori.1", 4), ("features.2.conv.2", 8)):
         w = mods[path].weight
         c = w.shape[0]
-        # weights packed; fp32 weight scale + int8 zero point per channel; int32 bias + fp32 scale + int32 zp
-        want = math.ceil(w.numel() * bits / 8) + c * (4 + 1) + c * (4 + 4 + 4)
-        assert layers[path].param_bytes == want, path
-    assert layer_bytes(mods["ori.1"].weight.numel(), mods["ori.1"].weight.shape[0], 4) < layers["ori.1"].param_bytes
+        packed = math.ceil(w.numel() * bits / 8) + c * 4 + c * 4  # weights, fp32 scale, int32 bias
+        assert layers[path].param_bytes_packed == packed == layer_bytes(w.numel(), c, bits), path
+        assert layers[path].param_bytes == packed + c * 1 + c * (4 + 4), path  # + zero point, bias scale and zp
 
 
 @pytest.mark.slow  # qonnx executes node by node in Python: ~15 s an image on 2 shared cores
@@ -255,3 +247,80 @@ def test_weight_fake_quant_grid():
     s = torch.tensor([0.3, 2.0 / 3])
     assert torch.allclose(got, torch.round(w / s[:, None]).clamp(-3, 3) * s[:, None])
     assert len(torch.unique(quantize_weight(torch.randn(1, 1000), 2))) == 3
+
+
+def _mixed_recipe(d: Path, model: Path, stage: dict) -> Path:
+    import yaml
+
+    cal = d / "cal.yaml"
+    cal.write_text(yaml.safe_dump({"kind": "synthetic", "split": "calib", "n": 8}))
+    rec = {"format_version": 2, "model": {"path": str(model)}, "eval": {"n": 8, "batch_size": 8},
+           "calibration": str(cal), "stages": [{"kind": "mixed_precision", **stage}],
+           "latency": {"runs": 30, "warmup": 0}, "output": str(d / "out")}  # fmt: skip
+    p = d / "rec.yaml"
+    p.write_text(yaml.safe_dump(rec))
+    return p
+
+
+@pytest.mark.parametrize(
+    ("stage", "field"),
+    [
+        ({"param_bytes": 100000, "weight_choices": [8, 5, 2]}, "stages.0.mixed_precision.weight_choices"),
+        ({"param_bytes": 100000, "keep_8bit": ["head.*"]}, "stages.0.mixed_precision.keep_8bit"),
+        ({"param_bytes": "zu3eg.sram"}, "stages.0.mixed_precision.param_bytes"),
+        ({"param_bytes": 0}, "stages.0.mixed_precision.param_bytes"),
+    ],
+)
+def test_bad_mixed_settings_are_one_line_exit_2(tmp_path, tiny_checkpoint, stage, field):
+    from typer.testing import CliRunner
+
+    from murso_edge.cli.main import app
+
+    rec = _mixed_recipe(tmp_path, tiny_checkpoint, stage)
+    r = CliRunner().invoke(app, ["quantize", "--recipe", str(rec)])
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert r.exit_code == 2 and len(lines) == 1 and f"field '{field}'" in lines[0], r.output
+    assert not (tmp_path / "out").exists()
+
+
+def test_budget_below_the_model_at_two_bits_is_exit_2(tmp_path, tiny_checkpoint):
+    from typer.testing import CliRunner
+
+    from murso_edge.cli.main import app
+
+    rec = _mixed_recipe(tmp_path, tiny_checkpoint, {"param_bytes": 1000, "images": 32})
+    r = CliRunner().invoke(app, ["quantize", "--recipe", str(rec)])
+    lines = [ln for ln in r.output.splitlines() if ln.strip() and "field" in ln]
+    assert r.exit_code == 2 and len(lines) == 1 and "field 'param_bytes': 1,000 B is below" in lines[0], r.output
+    assert not (tmp_path / "out" / "report.json").exists()
+
+
+@pytest.mark.slow
+def test_mixed_precision_stage_end_to_end(tmp_path, tiny_checkpoint):
+    """quantize with a mixed_precision stage: the report's candidate declares its per-layer bits, its packed bytes
+    are the gate's count of the artifact and fit the budget; the accuracy control's verdict is recorded."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from murso_edge.cli.main import app
+
+    stage = {"param_bytes": 1_500_000, "max_esa_rel": 0.5, "images": 32, "batch_size": 16,
+             "scheme": {"weights": "per_channel", "activations": "int8"}, "calibration_images": 8,
+             "sensitivity": {"n": 8, "batch_size": 8}}  # fmt: skip
+    rec = _mixed_recipe(tmp_path, tiny_checkpoint, stage)
+    r = CliRunner().invoke(app, ["quantize", "--recipe", str(rec)])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    cand = rep["candidates"]["mixed"]
+    assert cand["precision"] == "mixed" and cand["numerics"]["layers"]
+    assert all(b in (2, 3, 4) for b in cand["numerics"]["layers"].values())
+    art = tmp_path / "out" / cand["file"]
+    assert cand["param_bytes_packed"] == analyse(art).param_bytes_packed <= 1_500_000 < cand["param_bytes"]
+    ctl = rep["stages"][0]["details"]["mixed"]["accuracy_control"]
+    assert isinstance(ctl["met"], bool) and ctl["rounds"][0]["val"]["n"] == 8
+    r = CliRunner().invoke(app, ["gate", "--report", str(tmp_path / "out" / "report.json"), "--target", "zu3eg",
+                                 "--budget", str(Path(__file__).parents[1] / "recipes/budgets/fpga-bram.yaml")])
+    gate_json = tmp_path / "out" / "gate-zu3eg" / "gate.json"
+    gate = [c for c in json.loads(gate_json.read_text())["checks"] if c["id"] == "param_bytes"]
+    assert gate[0]["value"] == cand["param_bytes_packed"] and gate[0]["limit"] == 950000, r.output

@@ -313,8 +313,10 @@ def write(result: dict[str, Any], out: Path) -> list[Path]:
 
     out.mkdir(parents=True, exist_ok=True)
     j, m = out / "sensitivity.json", out / "sensitivity.md"
-    atomic_write(j, json.dumps(result, indent=1, sort_keys=True) + "\n")
-    atomic_write(m, table_markdown(result))
+    with atomic_write(j) as f:
+        f.write(json.dumps(result, indent=1, sort_keys=True) + "\n")
+    with atomic_write(m) as f:
+        f.write(table_markdown(result))
     return [j, m]
 
 

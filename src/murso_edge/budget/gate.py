@@ -160,7 +160,8 @@ def evaluate_gate(
     measured = {
         "esa_degradation_rel": cand["degradation"]["esa_rel"],
         "esa_degradation_abs": cand["degradation"]["esa_abs"],
-        "param_bytes": graph.param_bytes,
+        # mixed precision (issue 26): weights at their real bit widths, packed (budget.graph.analyse)
+        "param_bytes": graph.param_bytes_packed if precision.label == "mixed" else graph.param_bytes,
         "peak_activation_bytes": graph.peak_activation_bytes,
         "latency_ms_estimate": target.estimate_latency_ms(graph.macs, precision),
     }

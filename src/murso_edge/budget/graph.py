@@ -36,6 +36,7 @@ class LayerInfo:
     macs: int
     out_shape: tuple[int, ...]
     precision: str  # "int8" (quantized weights) or "fp32"
+    param_bytes_packed: int = 0  # weights at their bits + weight scales + int32 biases (issue 26; see analyse)
 
 
 @dataclass
@@ -43,6 +44,7 @@ class GraphReport:
     layers: list[LayerInfo] = field(default_factory=list)
     params: int = 0
     param_bytes: int = 0
+    param_bytes_packed: int = 0
     macs: int = 0
     peak_activation_bytes: int = 0
     peak_at: str = ""
@@ -53,6 +55,7 @@ class GraphReport:
         return {
             "params": self.params,
             "param_bytes": self.param_bytes,
+            "param_bytes_packed": self.param_bytes_packed,
             "macs": self.macs,
             "peak_activation_bytes": self.peak_activation_bytes,
             "peak_at": self.peak_at,
@@ -137,17 +140,24 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
             return consts.get(dq_weight[name][0])
         return None
 
-    def param_cost(name: str) -> tuple[int, int, bool]:
-        """(parameter count, stored bytes, quantized?) of one weight/bias input."""
+    def param_cost(name: str) -> tuple[int, int, bool, int]:
+        """(parameter count, stored bytes, quantized?, packed bytes) of one weight/bias input. Packed (issue 26):
+        what a target must hold at the least: weights at their bits, ceil(n * bits / 8), with their scales, an int32
+        bias as 4 bytes an element; zero points only when not all 0, no bias scale (it is s_in * s_w)."""
         name = resolve(name)
         if name in dq_weight:
             w, s, z = dq_weight[name]
             wbytes = -(-consts[w].size * packed_bits[w] // 8) if w in packed_bits else consts[w].nbytes
-            nbytes = wbytes + consts[resolve(s)].nbytes + (consts[resolve(z)].nbytes if z else 0)
-            return int(consts[w].size), int(nbytes), True
+            zbytes = consts[resolve(z)].nbytes if z else 0
+            nbytes = wbytes + consts[resolve(s)].nbytes + zbytes
+            if consts[w].dtype == np.int32:
+                packed = consts[w].nbytes
+            else:
+                packed = wbytes + consts[resolve(s)].nbytes + (zbytes if z and np.any(consts[resolve(z)]) else 0)
+            return int(consts[w].size), int(nbytes), True, int(packed)
         if name in consts:
-            return int(consts[name].size), int(consts[name].nbytes), False
-        return 0, 0, False
+            return int(consts[name].size), int(consts[name].nbytes), False, int(consts[name].nbytes)
+        return 0, 0, False, 0
 
     rep = GraphReport()
     first_in = g.input[0].name
@@ -168,11 +178,14 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
         out_shape = shapes.get(n.output[0], ())
         macs = _macs(n, out_shape, const_of(n.input[1]))
         q = any(c[2] for c in counts)
+        packed = sum(c[3] for c in counts)
         rep.layers.append(
-            LayerInfo(n.name, n.op_type, module_path(n), params, nbytes, macs, out_shape, "int8" if q else "fp32")
+            LayerInfo(n.name, n.op_type, module_path(n), params, nbytes, macs, out_shape, "int8" if q else "fp32",
+                      packed)  # fmt: skip
         )
     rep.params = sum(x.params for x in rep.layers)
     rep.param_bytes = sum(x.param_bytes for x in rep.layers)
+    rep.param_bytes_packed = sum(x.param_bytes_packed for x in rep.layers)
     rep.macs = sum(x.macs for x in rep.layers)
 
     def act_bytes(name: str) -> int:

@@ -40,10 +40,10 @@ class Plan:
 
 
 def layer_bytes(n_weights: int, out_channels: int, bits: int) -> int:
-    """Packed bytes of one layer: ceil(n * bits / 8) weights plus per output channel a fp32 weight scale, an int32
-    bias and its fp32 scale (12 bytes; zero points are 0 and not stored), as the gate's packed count reads them
-    (``budget.graph``: it also counts the stored zero points and the bias zero points, a few bytes per channel)."""
-    return math.ceil(n_weights * bits / 8) + 12 * out_channels
+    """Packed bytes of one layer as the gate counts them (``budget.graph``, ``param_bytes_packed``):
+    ceil(n * bits / 8) weights plus per output channel a fp32 weight scale and an int32 bias (8 bytes; zero
+    points are 0 and bias scales are s_in * s_w, neither stored)."""
+    return math.ceil(n_weights * bits / 8) + 8 * out_channels
 
 
 def sensitivity_table(result: dict[str, Any]) -> dict[tuple[str, str, int], float]:

@@ -25,7 +25,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from murso_edge.errors import UserError
 from murso_edge.export.artifacts import artifact_filename
@@ -63,23 +63,32 @@ class MixedPrecisionSettings(QatSettings):
     sensitivity_file: str | None = None
     accuracy_control: AccuracyControl | None = None
 
+    @field_validator("weight_choices", "input_choices")
+    @classmethod
+    def _bits(cls, values: list[int], info) -> list[int]:
+        allowed = WEIGHT_BITS if info.field_name == "weight_choices" else INPUT_BITS
+        bad = [b for b in values if isinstance(b, bool) or b not in allowed]
+        if bad or 8 not in values:
+            raise ValueError(f"{bad or values}: bits must be in {sorted(allowed)}, 8 among them")
+        return values
+
+    @field_validator("param_bytes")
+    @classmethod
+    def _budget(cls, v: int | str | None) -> int | str | None:
+        if isinstance(v, bool) or (isinstance(v, int) and v <= 0):
+            raise ValueError(f"{v!r} is not a positive number of bytes")
+        if isinstance(v, str) and v.count(".") != 1:
+            raise ValueError(f"{v!r}: expected bytes or target.memory (zu3eg.bram)")
+        return v
+
     @model_validator(mode="after")
     def _check_mixed(self) -> MixedPrecisionSettings:
-        for name, values, allowed in (("weight_choices", self.weight_choices, WEIGHT_BITS),
-                                      ("input_choices", self.input_choices, INPUT_BITS)):  # fmt: skip
-            bad = [b for b in values if isinstance(b, bool) or b not in allowed]
-            if bad or 8 not in values:
-                raise ValueError(f"{name}: {bad or values} (bits must be in {sorted(allowed)}, 8 among them)")
         if 4 not in self.input_choices and self.input_4bit_max is not None:
             raise ValueError("input_4bit_max: input_choices does not allow 4 bits")
         if self.max_esa_rel is None and self.param_bytes is None:
             raise ValueError("set param_bytes (a budget) and/or max_esa_rel")
         if self.accuracy_control is not None and self.max_esa_rel is None:
             raise ValueError("accuracy_control: needs max_esa_rel (the limit it enforces)")
-        if isinstance(self.param_bytes, bool) or (isinstance(self.param_bytes, int) and self.param_bytes <= 0):
-            raise ValueError(f"param_bytes: {self.param_bytes!r} is not a positive number of bytes")
-        if isinstance(self.param_bytes, str) and self.param_bytes.count(".") != 1:
-            raise ValueError(f"param_bytes: {self.param_bytes!r}: expected bytes or target.memory (zu3eg.bram)")
         if self.scheme.weight_bits or self.scheme.input_bits:
             raise ValueError("scheme.weight_bits / scheme.input_bits: chosen by this stage; leave them unset")
         return self
@@ -166,7 +175,7 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
     floor = minimum_bytes(shapes, cfg.weight_choices, cfg.keep_8bit)
     if budget is not None and floor > budget:
         raise UserError(
-            f"field 'param_bytes': {budget:,} B is below what this model needs with every layer at "
+            f"mixed_precision: field 'param_bytes': {budget:,} B is below what this model needs with every layer at "
             f"{min(cfg.weight_choices)} bits and keep_8bit/keep_float layers at 8/32 ({floor:,} B)"
         )
     result, images = _sensitivity(cfg, model, ctx)

@@ -204,7 +204,7 @@ def _run_in(
             **file_record(c.path),
             "param_bytes": initializer_bytes(proto),
             # at the bits the weights really take (QCDQ: ceil(n * bits / 8)), as the gate counts them (issue 26)
-            "param_bytes_packed": analyse(proto).param_bytes,
+            "param_bytes_packed": analyse(proto).param_bytes_packed,
             "metrics": m,
             "degradation": degradation(m, baseline, scores.get(str(c.path)), base_scores),
             "latency_ms": timings[c.name]["median_ms"],

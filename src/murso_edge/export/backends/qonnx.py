@@ -17,7 +17,7 @@ zero point 0 on every ``Quant`` (a non-zero one refuses the export: exit 2, as i
 finite per-tensor or per-channel scale, weight/activation bit widths <= 8 (int32 bias ``Quant`` nodes are noted,
 FINN folds biases into thresholds), and only ops FINN's streamlining knows.
 
-Block RAM (``bram18``): FINN-plus was not installed (its estimates need its own build flow; see docs/mixed-precision.md),
+Block RAM (``bram18``): FINN-plus is not installed (see docs/mixed-precision.md for why),
 so the weights' RAM is counted here: each layer's weights held in one memory of width ``PE * SIMD * bits`` and depth
 ``weights / (PE * SIMD)`` (fully folded: PE = SIMD = 1), mapped onto Xilinx 18 Kb block RAMs in the aspect ratio
 that needs the fewest: 1x16384, 2x8192, 4x4096, 9x2048, 18x1024, 36x512 (UG573, RAMB18E2 widths).
