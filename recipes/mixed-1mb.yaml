@@ -2,7 +2,7 @@
 # it) with per-layer weight bits in {2, 3, 4, 8} chosen greedily by measured sensitivity per byte saved, then QAT
 # (torchao PT2E, narrow quant_min/quant_max, distillation) and a QCDQ ONNX artifact that onnxruntime runs exactly.
 # Activations int8 symmetric: zero point 0 everywhere, what FINN (export --backend qonnx) needs.
-#   murso-edge sensitivity --recipe recipes/mixed-1mb.yaml --plot docs/sensitivity.png   # -> out/mixed-1mb/
+#   murso-edge sensitivity --recipe recipes/mixed-1mb.yaml --out out/sensitivity-8bins --plot docs/sensitivity.png
 #   murso-edge quantize --recipe recipes/mixed-1mb.yaml
 #   murso-edge gate --report out/mixed-1mb/report.json --target zu3eg --budget recipes/budgets/fpga-bram.yaml
 format_version: 2
@@ -17,8 +17,8 @@ stages:
     param_bytes: 1000000
     max_esa_rel: 0.03                 # checked on the validation images after QAT: details.accuracy_control.met
     scheme: {weights: per_channel, activations: int8}
-    sensitivity: {n: 128}             # validation split, seed 1
-    sensitivity_file: out/mixed-1mb/sensitivity.json   # written by `murso-edge sensitivity` on this model
+    sensitivity: {n: 64}              # validation split, seed 1 (CPU: 64 images, docs/mixed-precision.md)
+    sensitivity_file: out/sensitivity-8bins/sensitivity.json   # `murso-edge sensitivity --out out/sensitivity-8bins`
     calibration_images: 128
     images: 1600                      # CPU is scarce: a short schedule (docs/mixed-precision.md)
     batch_size: 16
