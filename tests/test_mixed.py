@@ -324,3 +324,23 @@ def test_mixed_precision_stage_end_to_end(tmp_path, tiny_checkpoint):
     gate_json = tmp_path / "out" / "gate-zu3eg" / "gate.json"
     gate = [c for c in json.loads(gate_json.read_text())["checks"] if c["id"] == "param_bytes"]
     assert gate[0]["value"] == cand["param_bytes_packed"] and gate[0]["limit"] == 950000, r.output
+
+
+def test_sensitivity_command_writes_table_json_and_plot(tmp_path, tiny_checkpoint):
+    import json
+
+    from typer.testing import CliRunner
+
+    from murso_edge.cli.main import app
+
+    stage = {"param_bytes": 1_000_000, "sensitivity": {"n": 8, "batch_size": 8, "weight_bits": [2], "input_bits": [4]}}
+    rec = _mixed_recipe(tmp_path, tiny_checkpoint, stage)
+    out, png = tmp_path / "sens", tmp_path / "s.png"
+    r = CliRunner().invoke(app, ["sensitivity", "--recipe", str(rec), "--out", str(out), "--plot", str(png)])
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "sensitivity.json").read_text())
+    assert res["n_images"] == 8 and len(res["rows"]) == 2 * 54  # every Conv/Linear, W2 and A4
+    assert {row["what"] for row in res["rows"]} == {"weights", "input"}
+    table = (out / "sensitivity.md").read_text()
+    assert table.count("\n") == 2 + 54 and "| features.0.0 |" in table
+    assert png.stat().st_size > 10_000
