@@ -35,7 +35,8 @@ def main() -> None:
         for c in rep["candidates"].values():
             nbytes = c.get("param_bytes_packed", c["param_bytes"])
             d = c["degradation"]
-            ours.append((f"{rep['name']}:{c['name']}", nbytes, c["metrics"]["esa"], d["esa_rel"], d.get("esa_rel_se")))
+            label = f"{rep.get('recipe', {}).get('name', Path(rp).parent.name)}:{c['name']}"
+            ours.append((label, nbytes, c["metrics"]["esa"], d["esa_rel"], d.get("esa_rel_se")))
     for label, nbytes, esa, rel, se in ours:
         ax.errorbar(nbytes, esa, yerr=(se or 0) * esa / max(1 + rel, 1e-9), fmt="o", ms=6)
         ax.annotate(f"{label}\n{100 * rel:+.1f} %", (nbytes, esa), fontsize=7, xytext=(4, 4),
