@@ -36,6 +36,7 @@ class LayerInfo:
     macs: int
     out_shape: tuple[int, ...]
     precision: str  # "int8" (quantized weights) or "fp32"
+    param_bytes_packed: int = 0  # weights at their bits + weight scales + int32 biases (issue 26; see analyse)
 
 
 @dataclass
@@ -43,6 +44,7 @@ class GraphReport:
     layers: list[LayerInfo] = field(default_factory=list)
     params: int = 0
     param_bytes: int = 0
+    param_bytes_packed: int = 0
     macs: int = 0
     peak_activation_bytes: int = 0
     peak_at: str = ""
@@ -53,6 +55,7 @@ class GraphReport:
         return {
             "params": self.params,
             "param_bytes": self.param_bytes,
+            "param_bytes_packed": self.param_bytes_packed,
             "macs": self.macs,
             "peak_activation_bytes": self.peak_activation_bytes,
             "peak_at": self.peak_at,
@@ -103,6 +106,7 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
     alias: dict[str, str] = {}
     quantized_acts: set[str] = set()
     dq_weight: dict[str, tuple[str, str, str | None]] = {}  # DQ output -> (int weight, scale, zero point)
+    packed_bits: dict[str, int] = {}  # QCDQ weights (issue 26): constant -> bits it is stored at, packed
     for n in g.node:
         if n.op_type in FUSED_ACTIVATIONS and len(idx.users(n.input[0])) == 1:
             # runtimes fuse ReLU/Clip into the producing conv: no separate tensor is stored
@@ -111,11 +115,16 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
             alias[n.output[0]] = alias.get(n.input[0], n.input[0])
         elif n.op_type == "DequantizeLinear":
             src = n.input[0]
+            zp = n.input[2] if len(n.input) > 2 else None
             if src in consts or alias.get(src, src) in consts:
-                dq_weight[n.output[0]] = (alias.get(src, src), n.input[1], n.input[2] if len(n.input) > 2 else None)
+                dq_weight[n.output[0]] = (alias.get(src, src), n.input[1], zp)
             else:
-                p = producer.get(src)
-                if p is not None and p.op_type == "QuantizeLinear":
+                p = producer.get(alias.get(src, src))  # through a QCDQ Clip between Q and DQ (aliased above)
+                bits = qcdq_bits(idx, n)
+                if p is not None and p.op_type == "QuantizeLinear" and bits and p.input[0] in consts:
+                    dq_weight[n.output[0]] = (p.input[0], n.input[1], zp)  # float container, stored at `bits`
+                    packed_bits[p.input[0]] = bits
+                elif p is not None and p.op_type == "QuantizeLinear":
                     real = alias.get(p.input[0], p.input[0])
                     alias[n.output[0]] = real
                     quantized_acts.add(real)
@@ -131,16 +140,24 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
             return consts.get(dq_weight[name][0])
         return None
 
-    def param_cost(name: str) -> tuple[int, int, bool]:
-        """(parameter count, stored bytes, quantized?) of one weight/bias input."""
+    def param_cost(name: str) -> tuple[int, int, bool, int]:
+        """(parameter count, stored bytes, quantized?, packed bytes) of one weight/bias input. Packed (issue 26):
+        what a target must hold at the least: weights at their bits, ceil(n * bits / 8), with their scales, an int32
+        bias as 4 bytes an element; zero points only when not all 0, no bias scale (it is s_in * s_w)."""
         name = resolve(name)
         if name in dq_weight:
             w, s, z = dq_weight[name]
-            nbytes = consts[w].nbytes + consts[resolve(s)].nbytes + (consts[resolve(z)].nbytes if z else 0)
-            return int(consts[w].size), int(nbytes), True
+            wbytes = -(-consts[w].size * packed_bits[w] // 8) if w in packed_bits else consts[w].nbytes
+            zbytes = consts[resolve(z)].nbytes if z else 0
+            nbytes = wbytes + consts[resolve(s)].nbytes + zbytes
+            if consts[w].dtype == np.int32:
+                packed = consts[w].nbytes
+            else:
+                packed = wbytes + consts[resolve(s)].nbytes + (zbytes if z and np.any(consts[resolve(z)]) else 0)
+            return int(consts[w].size), int(nbytes), True, int(packed)
         if name in consts:
-            return int(consts[name].size), int(consts[name].nbytes), False
-        return 0, 0, False
+            return int(consts[name].size), int(consts[name].nbytes), False, int(consts[name].nbytes)
+        return 0, 0, False, 0
 
     rep = GraphReport()
     first_in = g.input[0].name
@@ -161,11 +178,14 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
         out_shape = shapes.get(n.output[0], ())
         macs = _macs(n, out_shape, const_of(n.input[1]))
         q = any(c[2] for c in counts)
+        packed = sum(c[3] for c in counts)
         rep.layers.append(
-            LayerInfo(n.name, n.op_type, module_path(n), params, nbytes, macs, out_shape, "int8" if q else "fp32")
+            LayerInfo(n.name, n.op_type, module_path(n), params, nbytes, macs, out_shape, "int8" if q else "fp32",
+                      packed)  # fmt: skip
         )
     rep.params = sum(x.params for x in rep.layers)
     rep.param_bytes = sum(x.param_bytes for x in rep.layers)
+    rep.param_bytes_packed = sum(x.param_bytes_packed for x in rep.layers)
     rep.macs = sum(x.macs for x in rep.layers)
 
     def act_bytes(name: str) -> int:
@@ -185,6 +205,19 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
         compute, resolve, set(consts) | set(dq_weight), act_bytes, [o.name for o in g.output], first_in
     )
     return rep
+
+
+def qcdq_bits(idx: GraphIndex, dq: onnx.NodeProto) -> int | None:
+    """Bit width of a ``QuantizeLinear -> Clip(lo, hi) -> DequantizeLinear`` chain ending in ``dq`` (qonnx's
+    QCDQ rule: ceil(log2(hi - lo + 1))), None for any other producer."""
+    clip = idx.producer.get(dq.input[0])
+    if clip is None or clip.op_type != "Clip" or len(clip.input) < 3:
+        return None
+    q = idx.producer.get(clip.input[0])
+    lo, hi = idx.const(clip.input[1]), idx.const(clip.input[2])
+    if q is None or q.op_type != "QuantizeLinear" or lo is None or hi is None or lo.size != 1 or hi.size != 1:
+        return None
+    return int(np.ceil(np.log2(int(hi) - int(lo) + 1)))
 
 
 def _macs(n: onnx.NodeProto, out_shape: tuple[int, ...], w: np.ndarray | None) -> int:
