@@ -570,7 +570,7 @@ def export(
         None, "--target", help="Record this target profile in the manifest (its deploy backend/arch are the defaults)."
     ),
     backend: str | None = typer.Option(
-        None, "--backend", help="onnxruntime or ncnn (default: the target profile's, else onnxruntime)."
+        None, "--backend", help="onnxruntime, ncnn or qonnx (default: the target profile's, else onnxruntime)."
     ),
     arch: str | None = typer.Option(None, "--arch", help="armv7, aarch64 or x86_64: the board the bundle is for."),
     precision: str | None = typer.Option(None, "--precision", help="Deprecated: 'fp32' = --candidate fp32."),

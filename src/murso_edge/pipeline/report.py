@@ -208,7 +208,7 @@ def select_candidate(rep: dict[str, Any], path: Path, name: str | None) -> dict[
     """The candidate to gate or export: ``name``, else the report's final one (report v2 and v3); v1 reports have
     one, ``int8``.
 
-    Returns ``{name, file, sha256, precision, metrics, degradation}``. The degradation is re-derived from the
+    Returns ``{name, file, sha256, precision, metrics, degradation}`` (and ``numerics`` where the report has it). The degradation is re-derived from the
     candidate's and the baseline's ESA, and a report whose stated degradation disagrees with its own figures is refused.
     """
     if is_staged(rep):
@@ -256,6 +256,8 @@ def select_candidate(rep: dict[str, Any], path: Path, name: str | None) -> dict[
         "precision": precision,
         "metrics": metrics,
         "degradation": derived,
+        # the typed precision's record (report v2 after it was added, v3): export and gate read it, not the label
+        **({"numerics": c["numerics"]} if is_staged(rep) and "numerics" in c else {}),
     }
 
 

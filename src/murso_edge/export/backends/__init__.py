@@ -46,6 +46,14 @@ BACKENDS: dict[str, BackendInfo] = {
         "the registry has no armv7 wheel of onnxruntime; deploy a Cortex-A9 with --backend ncnn",
     ),
     "ncnn": BackendInfo("ncnn", "murso_edge.export.backends.ncnn", DEPLOY_TABLE["ncnn"].arches, ""),
+    # not a CPU backend: a QONNX graph for FINN's programmable-logic flow (no --arch; the gate's `bram` memory check
+    # is its budget)
+    "qonnx": BackendInfo(
+        "qonnx",
+        "murso_edge.export.backends.qonnx",
+        (),
+        "a QONNX graph is built for the FPGA fabric by FINN, not an arch",
+    ),
 }
 
 

@@ -123,7 +123,8 @@ def finn_check(model) -> dict[str, Any]:
             violations.append(f"{n.name}: scale is neither per-tensor nor per-channel (shape {scale.shape})")
         if bits > 8:
             (notes if bits == 32 else violations).append(
-                f"{n.name}: {bits}-bit" + (" (an int32 bias: FINN folds it into thresholds)" if bits == 32 else ""))
+                f"{n.name}: {bits}-bit" + (" (an int32 bias: FINN folds it into thresholds)" if bits == 32 else "")
+            )
         quant_of[n.output[0]] = (bits, n.input[0] in inits)
     ops = sorted({n.op_type for n in model.graph.node} - FINN_OPS)
     for op in ops:
@@ -176,3 +177,16 @@ def execute_qonnx(path: Path, x: np.ndarray) -> dict[str, np.ndarray]:
     model = ModelWrapper(str(path))
     outs = [execute_onnx(model, {model.graph.input[0].name: x[i : i + 1]}) for i in range(len(x))]
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+
+def build(job: Any, stage: Path) -> Any:
+    """The export seam's entry (``murso-edge export --backend qonnx``): the candidate's QCDQ graph as QONNX for
+    FINN, with its FINN-constraint check beside it; pose decoding stays on the ARM (decoding.json)."""
+    from murso_edge.export.backends import BackendFiles
+
+    write_qonnx(job.artifact, stage)
+    return BackendFiles(
+        manifest={"model": QONNX_FILE, "finn_check": CHECK_FILE, "runtime": "FINN (qonnx QONNX graph)"},
+        decoding_in_graph=False,
+        requirements=["qonnx (pip install qonnx) to execute it; FINN to build the programmable-logic design"],
+    )
