@@ -208,7 +208,8 @@ def select_candidate(rep: dict[str, Any], path: Path, name: str | None) -> dict[
     """The candidate to gate or export: ``name``, else the report's final one (report v2 and v3); v1 reports have
     one, ``int8``.
 
-    Returns ``{name, file, sha256, precision, metrics, degradation}`` (and ``numerics`` where the report has it). The degradation is re-derived from the
+    Returns ``{name, file, sha256, precision, metrics, degradation}`` (and ``numerics`` where the report has it).
+    The degradation is re-derived from the
     candidate's and the baseline's ESA, and a report whose stated degradation disagrees with its own figures is refused.
     """
     if is_staged(rep):
