@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 from murso_edge.board import runtime as board
 from murso_edge.cli.main import app
 from murso_edge.export.backends import deploy_defaults
+from murso_edge.runner_build import runner_binary
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,6 +73,8 @@ def test_both_backends_write_a_verified_bundle_whose_manifest_lists_every_file(b
         "ncnn": {"decoding.json", "model.ncnn.bin", "model.ncnn.param", "ncnn.json", "preprocess.json"},
     }.items():
         b = bundles[name]
+        if name == "ncnn" and runner_binary("armv7") is not None:
+            expect = expect | {"murso-run"}  # the board program rides in the bundle once it is built for the arch
         man = board.verify_bundle(b, strict=True)  # every listed file's sha256, nothing unlisted, digest sealed
         assert set(man["files"]) == expect == {p.name for p in b.iterdir()} - {board.MANIFEST}
         assert man["format_version"] == board.BUNDLE_FORMAT_VERSION

@@ -6,6 +6,7 @@ cores: 4
 clock_mhz: 1200
 l2_bytes: 1048576        # 1024 KiB shared
 ocm_bytes: 262144       # on-chip memory, 256 KiB
+bram_bytes: 1437696     # PL block RAM: 312 x 36 Kb blocks (vendor table recalled in docs/reference/targets.md; UltraRAM not counted)
 ddr_bytes: 2147483648
 model_ddr_share: 0.25        # share of DDR the flight software grants the pose network (a default: set yours)
 simd: "NEON (no sdot)"

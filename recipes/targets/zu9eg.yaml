@@ -6,6 +6,7 @@ cores: 4
 clock_mhz: 1200
 l2_bytes: 1048576        # 1024 KiB shared
 ocm_bytes: 262144       # on-chip memory, 256 KiB
+bram_bytes: 4202496     # PL block RAM: 912 x 36 Kb blocks (vendor table recalled in docs/reference/targets.md; UltraRAM not counted)
 ddr_bytes: 4294967296
 model_ddr_share: 0.25        # share of DDR the flight software grants the pose network (a default: set yours)
 simd: "NEON (no sdot)"

@@ -6,6 +6,7 @@ cores: 2
 clock_mhz: 1000
 l2_bytes: 524288        # 512 KiB shared
 ocm_bytes: 262144       # on-chip memory, 256 KiB
+bram_bytes: 1221120     # PL block RAM: 265 x 36 Kb blocks (vendor table recalled in docs/reference/targets.md; UltraRAM not counted)
 ddr_bytes: 1073741824
 model_ddr_share: 0.25        # share of DDR the flight software grants the pose network (a default: set yours)
 simd: "NEON (no int8 dot product)"
