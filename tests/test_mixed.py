@@ -121,6 +121,7 @@ def test_packed_parameter_bytes_count_real_bit_widths(mixed_artifact):
 
 @pytest.mark.slow  # qonnx executes node by node in Python: ~15 s an image on 2 shared cores
 def test_qonnx_reads_the_bits_and_executes_with_the_same_poses(mixed_artifact, tmp_path):
+    pytest.importorskip("qonnx", reason="the qonnx package is not installed (pip install 'murso-edge[fpga]')")
     from murso_edge.export.backends.qonnx import QONNX_FILE, execute_qonnx, write_qonnx
 
     if mixed_artifact["activations"] == "uint8":  # asymmetric activations: refused, zero point named

@@ -95,9 +95,12 @@ def to_qcdq_everywhere(proto: onnx.ModelProto) -> onnx.ModelProto:
 
 def to_qonnx(proto: onnx.ModelProto):
     """A qonnx ``ModelWrapper`` of the QCDQ graph after ``QCDQToQuant`` (shapes inferred)."""
-    from qonnx.core.modelwrapper import ModelWrapper
-    from qonnx.transformation.infer_shapes import InferShapes
-    from qonnx.transformation.qcdq_to_qonnx import QCDQToQuant
+    try:
+        from qonnx.core.modelwrapper import ModelWrapper
+        from qonnx.transformation.infer_shapes import InferShapes
+        from qonnx.transformation.qcdq_to_qonnx import QCDQToQuant
+    except ImportError:
+        raise UserError("--backend qonnx needs the qonnx package: pip install 'murso-edge[fpga]'") from None
 
     model = ModelWrapper(to_qcdq_everywhere(proto))
     model = model.transform(InferShapes())
