@@ -19,28 +19,28 @@ import sys
 from pathlib import Path
 
 
-def card_point(path: Path) -> list[tuple[str, float, float, float, float]]:
-    c = json.loads(path.read_text())
-    sc = c.get("scenes")
-    if not sc or "v1" not in sc:
-        raise SystemExit(f"{path}: no 'scenes' with v1 (release it with --scenes v1,...,shift-...)")
-    shifted = [r for k, r in sc.items() if k.startswith("shift-")]
+def scenes_point(name: str, scenes: dict, where: Path) -> tuple[str, float, float, float, float]:
+    """(name, v1 ESA, its SE, mean ESA over the ``shift-*`` scenes, its SE as independent sets) of per-scene rows."""
+    if "v1" not in scenes:
+        raise SystemExit(f"{where}: no v1 scene (measure v1 with the shift-* presets)")
+    shifted = [r for k, r in scenes.items() if k.startswith("shift-")]
+    if not shifted:
+        raise SystemExit(f"{where}: no shift-* scene")
     mean = sum(r["esa"] for r in shifted) / len(shifted)
     se = math.sqrt(sum(r["esa_se"] ** 2 for r in shifted)) / len(shifted)
-    return [(path.name.removesuffix(".card.json"), sc["v1"]["esa"], sc["v1"]["esa_se"], mean, se)]
+    return name, scenes["v1"]["esa"], scenes["v1"]["esa_se"], mean, se
+
+
+def card_point(path: Path) -> list[tuple[str, float, float, float, float]]:
+    """A model card written by ``murso-edge release --scenes ...``."""
+    scenes = json.loads(path.read_text()).get("scenes") or {}
+    return [scenes_point(path.name.removesuffix(".card.json"), scenes, path)]
 
 
 def jsonl_point(path: Path) -> list[tuple[str, float, float, float, float]]:
     """Rows of ``benchmarks/shift_eval.py`` (one JSON per scene), named by the file's stem."""
     rows = {r["scene"]: r for r in map(json.loads, path.read_text().splitlines()) if r}
-    card = {"scenes": {k: {"esa": r["esa"], "esa_se": r["esa_se"]} for k, r in rows.items()}}
-    tmp = {"v1": card["scenes"].get("v1")}
-    if tmp["v1"] is None:
-        raise SystemExit(f"{path}: no v1 row")
-    shifted = [r for k, r in card["scenes"].items() if k.startswith("shift-")]
-    mean = sum(r["esa"] for r in shifted) / len(shifted)
-    se = math.sqrt(sum(r["esa_se"] ** 2 for r in shifted)) / len(shifted)
-    return [(path.stem, tmp["v1"]["esa"], tmp["v1"]["esa_se"], mean, se)]
+    return [scenes_point(path.stem, rows, path)]
 
 
 def report_points(path: Path) -> list[tuple[str, float, float, float, float]]:
