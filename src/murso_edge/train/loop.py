@@ -108,8 +108,18 @@ def build_data(recipe: TrainRecipe) -> tuple[Any, Camera, Any]:
     w, h = recipe.data.input_size
     if recipe.data.source == "synthetic":
         cam = Camera.speed().resized(w, h)
-        train = SyntheticDataset(recipe.data.train_seed, recipe.total_images, cam, recipe.data.scene)
-        val = SyntheticDataset(recipe.data.val_seed, recipe.data.val_images, cam, recipe.data.scene)
+        d = recipe.data
+        if d.scene_mix:
+            from murso_edge.data.mixture import MixedSceneDataset
+            from murso_edge.data.scenes import load_scene
+
+            scenes = [d.scene] + [load_scene(name, "data.scene_mix").scene for name in d.scene_mix]
+            weights = [1.0 - sum(d.scene_mix.values()), *d.scene_mix.values()]
+            train = MixedSceneDataset(d.train_seed, recipe.total_images, cam, scenes, weights)
+            val = MixedSceneDataset(d.val_seed, d.val_images, cam, scenes, weights)
+            return train, cam, val
+        train = SyntheticDataset(d.train_seed, recipe.total_images, cam, d.scene)
+        val = SyntheticDataset(d.val_seed, d.val_images, cam, d.scene)
         return train, cam, val
     from murso_edge.data.speed import SpeedDataset, split_train_val
 

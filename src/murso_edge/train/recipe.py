@@ -26,6 +26,9 @@ class DataSection(_Strict):
     root: str | None = None  # SPEED root when source == speed
     input_size: tuple[int, int] = (384, 240)  # W, H
     scene: SceneSpec = SceneSpec()
+    # Other scene presets mixed into the training and validation streams, name -> fraction of images (the rest use
+    # ``scene``); e.g. ``{v1: 0.5}`` keeps half the images in the look the warm-start model was trained on.
+    scene_mix: dict[str, float] = {}
     train_seed: int = SPLIT_SEEDS["train"]
     val_seed: int = SPLIT_SEEDS["val"]
     val_images: int = Field(500, ge=1)
@@ -36,6 +39,18 @@ class DataSection(_Strict):
     def _root_for_speed(self) -> DataSection:
         if self.source == "speed" and not self.root:
             raise ValueError("data.root is required when data.source is 'speed'")
+        if self.scene_mix:
+            if self.source != "synthetic":
+                raise ValueError("data.scene_mix: only a synthetic source mixes scenes")
+            bad = {k: v for k, v in self.scene_mix.items() if not 0 < v < 1}
+            if bad:
+                raise ValueError(f"data.scene_mix: each fraction must be in (0, 1), got {bad}")
+            if sum(self.scene_mix.values()) >= 1:
+                raise ValueError("data.scene_mix: the fractions must sum to less than 1 (the rest use data.scene)")
+            from murso_edge.data.scenes import preset_fields
+
+            for name in self.scene_mix:
+                preset_fields(name)  # an unknown preset is this field's error
         return self
 
 
