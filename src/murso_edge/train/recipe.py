@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from murso_edge.data.augment import AugmentSpec
 from murso_edge.data.synthetic import SPLIT_SEEDS, SceneSpec
@@ -35,22 +35,26 @@ class DataSection(_Strict):
     augment: AugmentSpec = AugmentSpec()
     workers: int = Field(1, ge=0)
 
+    @field_validator("scene_mix")
+    @classmethod
+    def _mix(cls, mix: dict[str, float]) -> dict[str, float]:
+        bad = {k: v for k, v in mix.items() if not 0 < v < 1}
+        if bad:
+            raise ValueError(f"each fraction must be in (0, 1), got {bad}")
+        if sum(mix.values()) >= 1:
+            raise ValueError("the fractions must sum to less than 1 (the rest of the images use data.scene)")
+        from murso_edge.data.scenes import preset_fields
+
+        for name in mix:
+            preset_fields(name)  # an unknown preset is this field's error
+        return mix
+
     @model_validator(mode="after")
     def _root_for_speed(self) -> DataSection:
         if self.source == "speed" and not self.root:
             raise ValueError("data.root is required when data.source is 'speed'")
-        if self.scene_mix:
-            if self.source != "synthetic":
-                raise ValueError("data.scene_mix: only a synthetic source mixes scenes")
-            bad = {k: v for k, v in self.scene_mix.items() if not 0 < v < 1}
-            if bad:
-                raise ValueError(f"data.scene_mix: each fraction must be in (0, 1), got {bad}")
-            if sum(self.scene_mix.values()) >= 1:
-                raise ValueError("data.scene_mix: the fractions must sum to less than 1 (the rest use data.scene)")
-            from murso_edge.data.scenes import preset_fields
-
-            for name in self.scene_mix:
-                preset_fields(name)  # an unknown preset is this field's error
+        if self.scene_mix and self.source != "synthetic":
+            raise ValueError("data.scene_mix: only a synthetic source mixes scenes")
         return self
 
 
