@@ -511,7 +511,7 @@ def test_trusted_run_verifies_with_the_public_key_and_matches_the_unsigned_run(s
 
 @pytest.mark.parametrize(
     "case",
-    ["missing", "garbage", "public key", "legacy hmac key", "rsa key"],
+    ["missing", "garbage", "public key", "legacy hmac key", "rsa key", "folder"],
 )
 def test_export_bad_sign_key_is_one_line_before_anything_is_built(tmp_path, case):
     pytest.importorskip("cryptography")
@@ -523,6 +523,8 @@ def test_export_bad_sign_key_is_one_line_before_anything_is_built(tmp_path, case
         key = tmp_path / "x.pub"
     elif case == "legacy hmac key":
         key.write_text("ab" * 32 + "\n")
+    elif case == "folder":
+        key.mkdir()
     elif case == "rsa key":
         from cryptography.hazmat.primitives.asymmetric import rsa
 
@@ -536,6 +538,7 @@ def test_export_bad_sign_key_is_one_line_before_anything_is_built(tmp_path, case
         "public key": "a public key; signing needs the private key",
         "legacy hmac key": "an HMAC key of the old 'run.py --new-key'",
         "rsa key": "not an Ed25519 private key",
+        "folder": "a folder, not a signing key file",
     }[case]
     # the report does not exist either: the key is read first, so its error is the one reported
     args = ["export", "--report", str(tmp_path / "none" / "report.json"), "--out", str(tmp_path / "b")]

@@ -101,6 +101,8 @@ def keygen(out: Path | str) -> tuple[Path, Path, str]:
 def load_signing_key(path: Path | str) -> Any:
     """The Ed25519 private key in ``path``, checked before any work, so a bad key never costs a build."""
     path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{path}: a folder, not a signing key file (pass the private key file, e.g. keys/release)")
     if not path.is_file():
         raise UserError(f"{path}: signing key not found (make one with 'murso-edge keygen --out {path}')")
     if path.stat().st_size > MAX_KEY_FILE_BYTES:
