@@ -26,28 +26,23 @@ that needs the fewest: 1x16384, 2x8192, 4x4096, 9x2048, 18x1024, 36x512 (UG573, 
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import onnx
 
+from murso_edge.budget.line_buffers import BRAM18_SHAPES, bram18, line_buffer
 from murso_edge.errors import UserError
+
+__all__ = ["BRAM18_SHAPES", "bram18", "build", "execute_qonnx", "finn_check", "to_qonnx", "write_qonnx"]
 
 QONNX_FILE = "model.qonnx.onnx"
 CHECK_FILE = "finn_check.json"
 # ops a FINN build flow converts (Quant -> MultiThreshold / weight datatypes; Conv -> Im2Col + MatMul; ...)
 FINN_OPS = {"Quant", "Conv", "Gemm", "MatMul", "Add", "Mul", "Relu", "Reshape", "Flatten", "Transpose",
             "GlobalAveragePool", "MaxPool", "Identity", "Concat"}  # fmt: skip
-BRAM18_SHAPES = ((1, 16384), (2, 8192), (4, 4096), (9, 2048), (18, 1024), (36, 512))  # (width bits, depth)
-
-
-def bram18(weights: int, bits: int, pe: int = 1, simd: int = 1) -> int:
-    """18 Kb block RAMs for one layer's weights: a memory ``pe * simd * bits`` wide and ``weights / (pe * simd)``
-    deep, in the cheapest RAMB18 aspect ratio (wider memories cascade blocks side by side, deeper ones stack)."""
-    width, depth = pe * simd * bits, math.ceil(weights / (pe * simd))
-    return min(math.ceil(width / w) * math.ceil(depth / d) for w, d in BRAM18_SHAPES)
+FINN_MAX_ACT_BITS = 8  # its default filter leaves wider Quant nodes unconverted (int32 biases are weights)
 
 
 def _zero_points(proto: onnx.ModelProto) -> list[str]:
@@ -107,8 +102,47 @@ def to_qonnx(proto: onnx.ModelProto):
     return model.transform(QCDQToQuant())
 
 
-def finn_check(model) -> dict[str, Any]:
-    """FINN's constraints on a QONNX model: violations named (node and rule), per-layer weight bits and BRAM."""
+def _activation_rules(model) -> list[str]:
+    """FINN's rule for an activation Quant after a Relu (``QuantReluHandler``: unsigned, not narrow). Any other
+    predecessor falls back to its ``QuantIdentityHandler`` (FINN ``ConvertQuantActToMultiThreshold``, main branch),
+    which needs only the zero point 0 checked above."""
+    from murso_edge.export.backends.finn_ready import quant_params
+
+    bad = []
+    for n in model.graph.node:
+        if n.op_type != "Quant" or model.get_initializer(n.input[0]) is not None:
+            continue
+        p = quant_params(model, n)
+        pred = model.find_producer(n.input[0])
+        after_relu = pred is not None and pred.op_type == "Relu"
+        if p["bits"] <= FINN_MAX_ACT_BITS and after_relu and (p["signed"] or p["narrow"]):
+            bad.append(f"{n.name}: Quant after a Relu is signed or narrow (FINN's QuantReluHandler needs neither)")
+    return bad
+
+
+def line_buffers(model) -> list[dict[str, Any]]:
+    """The sliding-window line buffer of every Conv FINN gives one (``budget.line_buffers``), at the bits of the
+    activation Quant feeding it (32 for a float input: FINN would refuse that, named elsewhere)."""
+    from murso_edge.export.backends.finn_ready import _attr
+
+    out = []
+    for n in model.graph.node:
+        if n.op_type != "Conv":
+            continue
+        shape = model.get_tensor_shape(n.input[0])
+        q = model.find_producer(n.input[0])
+        bits = int(model.get_initializer(q.input[3])) if q is not None and q.op_type == "Quant" else 32
+        kernel = _attr(n, "kernel_shape") or list(model.get_tensor_shape(n.input[1])[2:])
+        lb = line_buffer(n.name, kernel, _attr(n, "strides", [1, 1]), _attr(n, "pads", [0, 0, 0, 0]),
+                         tuple(shape[1:]), bits)  # fmt: skip
+        if lb is not None:
+            out.append(lb.record())
+    return out
+
+
+def finn_check(model, rewrites: dict[str, Any] | None = None) -> dict[str, Any]:
+    """FINN's constraints on a QONNX model: violations named (node and rule), per-layer weight bits and BRAM, the
+    sliding windows' line buffers. ``rewrites``: what :func:`finn_ready.finn_ready` did (recorded as is)."""
     violations: list[str] = []
     notes: list[str] = []
     quant_of: dict[str, tuple[int, bool]] = {}  # Quant output -> (bits, from a constant)
@@ -133,6 +167,9 @@ def finn_check(model) -> dict[str, Any]:
     for op in ops:
         names = [n.name for n in model.graph.node if n.op_type == op]
         violations.append(f"op {op} ({len(names)}x, e.g. {names[0]}): not in FINN's supported set")
+    for reason in (rewrites or {}).get("clips_kept", []):  # a float Clip left because no exact rewrite exists
+        violations.append(reason)
+    violations += _activation_rules(model)
     layers = []
     for n in model.graph.node:
         if n.op_type in ("Conv", "Gemm", "MatMul") and n.input[1] in quant_of:
@@ -140,19 +177,31 @@ def finn_check(model) -> dict[str, Any]:
             w = model.get_initializer(model.find_producer(n.input[1]).input[0])
             layers.append({"node": n.name, "weights": int(w.size), "weight_bits": bits,
                            "weight_bits_total": int(w.size) * bits, "bram18": bram18(int(w.size), bits)})  # fmt: skip
+    lbs = line_buffers(model)
+    weights_b18, lb_b18 = sum(x["bram18"] for x in layers), sum(x["bram18"] for x in lbs)
     return {
+        "format_version": 2,  # v2: the graph is the FINN-ready rewrite; line buffers added (v1 keys kept)
         "violations": violations,
         "notes": notes,
+        "rewrites": rewrites or {},
         "layers": layers,
-        "bram18_total": sum(x["bram18"] for x in layers),
+        "bram18_total": weights_b18,
         "bram18_rules": "PE = SIMD = 1; RAMB18 aspect ratios " + ", ".join(f"{w}x{d}" for w, d in BRAM18_SHAPES),
         "weight_bits_total": sum(x["weight_bits_total"] for x in layers),
+        "line_buffers": lbs,
+        "line_buffer_bits_total": sum(x["line_buffer_bits"] for x in lbs),
+        "line_buffer_bram18_total": lb_b18,
+        "bram18_total_with_line_buffers": weights_b18 + lb_b18,
+        "line_buffer_model": "FINN RTL ConvolutionInputGenerator (default style, SIMD = 1): ((K_h-1)*W_pad + K_w)"
+        " * C words of the input's activation bits, + the stride pre-load; see murso_edge.budget.line_buffers",
     }
 
 
 def write_qonnx(candidate_onnx: Path, staging: Path) -> list[str]:
-    """Write ``model.qonnx.onnx`` and ``finn_check.json`` for the QCDQ candidate into ``staging``; returns the file
-    names. A candidate with a non-zero zero point is refused (UserError, exit 2): FINN has no zero points."""
+    """Write ``model.qonnx.onnx`` (the FINN-ready rewrite, :mod:`finn_ready`) and ``finn_check.json`` for the QCDQ
+    candidate into ``staging``; returns the file names. A candidate with a non-zero zero point is refused
+    (UserError, exit 2): FINN has no zero points."""
+    from murso_edge.export.backends.finn_ready import finn_ready
     from murso_edge.io import atomic_write
 
     proto = onnx.load(str(candidate_onnx))
@@ -162,8 +211,8 @@ def write_qonnx(candidate_onnx: Path, staging: Path) -> list[str]:
             f"{candidate_onnx}: field 'zero_point' of {bad[0]} is not 0 ({len(bad)} Q/DQ nodes): FINN needs zero "
             "points of 0; train with scheme.activations: int8 (symmetric)"
         )
-    model = to_qonnx(proto)
-    check = finn_check(model)
+    model, record = finn_ready(to_qonnx(proto))
+    check = finn_check(model, record)
     staging.mkdir(parents=True, exist_ok=True)
     with atomic_write(staging / QONNX_FILE, "wb") as f:
         f.write(model.model.SerializeToString())
