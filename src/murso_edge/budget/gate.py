@@ -40,6 +40,8 @@ class Limits(BaseModel):
     # shifted sets (report v3, eval.shift): the worst set's relative ESA degradation, the mean of E_shift / E_in
     max_esa_rel_shift: float | None = None
     max_g_factor: float | None = None
+    # FPGA dataflow (issue 26): packed parameters + FINN's sliding-window line buffers in PL block RAM (e.g. `bram`)
+    pl_memory_bytes_max: Limit = None
 
     @field_validator("*")
     @classmethod
@@ -96,6 +98,22 @@ def _resolve_limit(value: Limit, target: TargetProfile, name: str) -> float | No
         except UserError as exc:
             raise UserError(f"budget field '{name}': {exc}") from None
     return float(value)
+
+
+def _pl_memory_check(graph, limits: Limits, target: TargetProfile) -> list[dict[str, Any]]:
+    """PL block RAM of a FINN dataflow design: packed parameters + line buffers (``GraphReport.pl_memory_bytes``),
+    against ``pl_memory_bytes_max``; no row when the budget does not set it (older gate outputs stay as they were)."""
+    if limits.pl_memory_bytes_max is None:
+        return []
+    limit = _resolve_limit(limits.pl_memory_bytes_max, target, "pl_memory_bytes_max")
+    value = float(graph.pl_memory_bytes)
+    return [{
+        "id": "pl_memory_bytes",
+        "description": "PL block RAM: packed parameters + FINN sliding-window line buffers",
+        "unit": "B", "value": value, "limit": limit, "limit_spec": limits.pl_memory_bytes_max,
+        "margin": limit - value, "status": "pass" if value <= limit else "fail",
+        "line_buffer_bits": graph.line_buffer_bits, "param_bytes_packed": graph.param_bytes_packed,
+    }]  # fmt: skip
 
 
 def verify_measurement(report_path: Path, rep: dict[str, Any], cand: dict[str, Any], art: Path) -> dict[str, float]:
@@ -197,6 +215,7 @@ def evaluate_gate(
                 "status": status,
             }
         )
+    checks += _pl_memory_check(graph, limits, target)  # a row only where the budget sets pl_memory_bytes_max
     checks += shift_checks(rep, report_path, cand["name"], limits)  # rows only where the report has shift sets
     return {
         "report": str(report_path),

@@ -37,6 +37,7 @@ class LayerInfo:
     out_shape: tuple[int, ...]
     precision: str  # "int8" (quantized weights) or "fp32"
     param_bytes_packed: int = 0  # weights at their bits + weight scales + int32 biases (issue 26; see analyse)
+    line_buffer_bits: int = 0  # FINN sliding-window buffer of a KxK/strided Conv (budget.line_buffers), else 0
 
 
 @dataclass
@@ -50,6 +51,13 @@ class GraphReport:
     peak_at: str = ""
     quantized: bool = False
     input_shape: tuple[int, ...] = ()
+    line_buffer_bits: int = 0  # FINN dataflow: all sliding-window line buffers (see input_activation_bits)
+
+    @property
+    def pl_memory_bytes(self) -> int:
+        """What a FINN dataflow design keeps in PL block RAM, as counted here: the packed parameters and the line
+        buffers of its sliding-window generators (bits rounded up to bytes). FIFOs are not counted."""
+        return self.param_bytes_packed + -(-self.line_buffer_bits // 8)
 
     def to_dict(self) -> dict:
         return {
@@ -61,6 +69,8 @@ class GraphReport:
             "peak_at": self.peak_at,
             "quantized": self.quantized,
             "input_shape": list(self.input_shape),
+            "line_buffer_bits": self.line_buffer_bits,
+            "pl_memory_bytes": self.pl_memory_bytes,
             "layers": [vars(x) | {"out_shape": list(x.out_shape)} for x in self.layers],
         }
 
@@ -179,14 +189,15 @@ def analyse(model: onnx.ModelProto | Path | str) -> GraphReport:
         macs = _macs(n, out_shape, const_of(n.input[1]))
         q = any(c[2] for c in counts)
         packed = sum(c[3] for c in counts)
-        rep.layers.append(
-            LayerInfo(n.name, n.op_type, module_path(n), params, nbytes, macs, out_shape, "int8" if q else "fp32",
-                      packed)  # fmt: skip
-        )
+        lb = _line_buffer_bits(n, shapes.get(n.input[0]), input_activation_bits(idx, n.input[0]))
+        info = LayerInfo(n.name, n.op_type, module_path(n), params, nbytes, macs, out_shape, "int8" if q else "fp32",
+                         packed, lb)  # fmt: skip
+        rep.layers.append(info)
     rep.params = sum(x.params for x in rep.layers)
     rep.param_bytes = sum(x.param_bytes for x in rep.layers)
     rep.param_bytes_packed = sum(x.param_bytes_packed for x in rep.layers)
     rep.macs = sum(x.macs for x in rep.layers)
+    rep.line_buffer_bits = sum(x.line_buffer_bits for x in rep.layers)
 
     def act_bytes(name: str) -> int:
         shp = shapes.get(name)
@@ -218,6 +229,47 @@ def qcdq_bits(idx: GraphIndex, dq: onnx.NodeProto) -> int | None:
     if q is None or q.op_type != "QuantizeLinear" or lo is None or hi is None or lo.size != 1 or hi.size != 1:
         return None
     return int(np.ceil(np.log2(int(hi) - int(lo) + 1)))
+
+
+def input_activation_bits(idx: GraphIndex, name: str) -> int:
+    """Bits of the activation tensor ``name`` as the QONNX export gives it to FINN: a QCDQ chain's bit width, 8 for
+    a plain int8/uint8 Q/DQ, 32 for a float tensor; one bit fewer for a signed quantization of a ReLU6 that the
+    export turns into Relu + an unsigned Quant (export.backends.finn_ready.relu6_fold: the same rule)."""
+    from murso_edge.export.backends.finn_ready import relu6_fold
+
+    dq = idx.producer.get(name)
+    if dq is None or dq.op_type != "DequantizeLinear":
+        return 32
+    src = idx.producer.get(dq.input[0])
+    q = idx.producer.get(src.input[0]) if src is not None and src.op_type == "Clip" else src
+    if q is None or q.op_type != "QuantizeLinear":
+        return 32
+    zp = idx.const(q.input[2]) if len(q.input) > 2 and q.input[2] else None
+    bits, signed, narrow = 8, zp is not None and zp.dtype == np.int8, 0
+    if src is not q:
+        lo, hi = idx.const(src.input[1]), idx.const(src.input[2])
+        bits = int(np.ceil(np.log2(int(hi) - int(lo) + 1)))
+        signed, narrow = int(lo) < 0, int(int(lo) == -int(hi))
+    relu6 = idx.producer.get(q.input[0])
+    scale = idx.const(q.input[1])
+    if relu6 is not None and relu6.op_type == "Clip" and len(relu6.input) > 2 and scale is not None:
+        lo6, hi6 = idx.const(relu6.input[1]), idx.const(relu6.input[2])
+        if lo6 is not None and hi6 is not None and lo6.size == 1 and float(lo6) == 0.0:
+            folded, _ = relu6_fold(float(hi6), scale, bits, int(signed), narrow)
+            bits = folded if folded is not None else bits
+    return bits
+
+
+def _line_buffer_bits(n: onnx.NodeProto, in_shape: tuple[int, ...] | None, bits: int) -> int:
+    """FINN's sliding-window line buffer of Conv ``n`` (budget.line_buffers), 0 for other ops or no window."""
+    from murso_edge.budget.line_buffers import line_buffer
+
+    if n.op_type != "Conv" or not in_shape or len(in_shape) != 4:
+        return 0
+    attrs = {a.name: onnx.helper.get_attribute_value(a) for a in n.attribute}
+    lb = line_buffer(n.name, attrs.get("kernel_shape", [1, 1]), attrs.get("strides", [1, 1]),
+                     attrs.get("pads", [0, 0, 0, 0]), tuple(in_shape[1:]), bits)  # fmt: skip
+    return 0 if lb is None else lb.line_buffer_bits
 
 
 def _macs(n: onnx.NodeProto, out_shape: tuple[int, ...], w: np.ndarray | None) -> int:
