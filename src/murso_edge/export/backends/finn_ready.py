@@ -101,6 +101,7 @@ def reduce_mean_to_gap(model) -> list[str]:
         model.graph.node.remove(n)
         new = [helper.make_node("GlobalAveragePool", [n.input[0]], [pooled], name=f"{n.name}_gap")]
         if not keep:
+            model.set_tensor_shape(pooled, [*shape[:2], 1, 1])
             new.append(helper.make_node("Flatten", [pooled], [out], name=f"{n.name}_flatten", axis=1))
         for i, node in enumerate(new):
             model.graph.node.insert(at + i, node)
