@@ -50,6 +50,19 @@ def test_line_buffer_block_rams_by_hand():
     assert bram18(12512, 8) == 7
 
 
+def test_finn_own_swg_estimate_by_hand():
+    """FINN's RTL sliding-window estimate (``bram_estimation``): the RAMB18 width from the depth (<= 512: 36, <= 1024:
+    18, <= 2048: 9, <= 4096: 4, <= 8192: 2, else 1), 16384-deep columns, the remainder at its own width.
+    18,240 words x 7 bits (a 960-channel depthwise 3x3 on 6 + 2 columns: (2 * 8 + 3) * 960): one full column of
+    7 one-bit blocks + the 1,856-deep rest at 9 bits wide (1 block) = 8; one shape for all (ours): 9x2048 ->
+    ceil(18240 / 2048) = 9. 12,512 x 8 (> 8192: 1 bit wide): 8 blocks (ours 7). 216 x 4: 1 (both)."""
+    from murso_edge.budget.line_buffers import bram18_finn_swg
+
+    lb = line_buffer("dw", [3, 3], [1, 1], [1, 1, 1, 1], (960, 4, 6), 7)
+    assert (lb.depth, lb.bram18_finn, lb.bram18) == (18240, 8, 9)
+    assert bram18_finn_swg(12512, 8) == 8 and bram18_finn_swg(216, 4) == 1
+
+
 def _quant_model(hi: float, scale: float, bits: int):
     """x -> Clip(0, hi) -> Quant(scale, signed, ``bits``) -> y, as qonnx's QCDQToQuant writes a ReLU6 input."""
     from qonnx.core.modelwrapper import ModelWrapper

@@ -133,7 +133,7 @@ def test_qonnx_reads_the_bits_and_executes_with_the_same_poses(mixed_artifact, t
     model = onnx.load(str(tmp_path / QONNX_FILE))
     inits = {i.name: onnx.numpy_helper.to_array(i) for i in model.graph.initializer}
     bits = sorted({int(inits[n.input[3]]) for n in model.graph.node if n.op_type == "Quant"})
-    assert bits == [2, 3, 4, 8, 32]  # weights 2/3/4/8, 4- and 8-bit activations, int32 biases
+    assert bits == [2, 3, 4, 7, 8, 32]  # weights 2/3/4/8, activations 4/8 (7 unsigned after a ReLU6), int32 biases
     assert not any(n.op_type in ("QuantizeLinear", "DequantizeLinear") for n in model.graph.node)
     x = _batches(1, seed=7, bs=1)[0]
     got = execute_qonnx(tmp_path / QONNX_FILE, x)
@@ -146,7 +146,9 @@ def test_qonnx_reads_the_bits_and_executes_with_the_same_poses(mixed_artifact, t
 
     check = json.loads((tmp_path / files[1]).read_text())
     assert not any("zero point" in v for v in check["violations"])
-    assert any("ReduceMean" in v for v in check["violations"])  # the pool is named, not hidden
+    # the FINN-ready rewrite (tests/test_finn_ready.py): the pool and the ReLU6 Clips are gone, nothing is left
+    assert check["violations"] == [] and check["rewrites"]["reduce_mean_to_global_average_pool"]
+    assert not any(n.op_type in ("ReduceMean", "Clip") for n in model.graph.node)
 
 
 def test_bram18_rules():
@@ -325,6 +327,9 @@ def test_mixed_precision_stage_end_to_end(tmp_path, tiny_checkpoint):
     gate_json = tmp_path / "out" / "gate-zu3eg" / "gate.json"
     gate = [c for c in json.loads(gate_json.read_text())["checks"] if c["id"] == "param_bytes"]
     assert gate[0]["value"] == cand["param_bytes_packed"] and gate[0]["limit"] == 950000, r.output
+    pl = [c for c in json.loads(gate_json.read_text())["checks"] if c["id"] == "pl_memory_bytes"]
+    lb = analyse(art).line_buffer_bits  # fpga-bram.yaml: packed parameters + FINN line buffers against the BRAM
+    assert lb > 0 and pl[0]["value"] == cand["param_bytes_packed"] + -(-lb // 8) and pl[0]["limit"] == 950000
 
 
 def test_sensitivity_command_writes_table_json_and_plot(tmp_path, tiny_checkpoint):

@@ -14,8 +14,10 @@ with ``W`` the padded input width, ``C`` the input channels, ``a`` the input act
 full rows plus K_w pixels, and for a stride > 1 the extra pre-load FINN adds. A depthwise convolution buffers the
 same (its channels are interleaved in the stream). Here SIMD = 1 (fully folded, as the weights' count), so the
 buffer is ``depth`` words ``a`` bits wide, mapped onto RAMB18s by the same aspect-ratio rule as the weights
-(:func:`bram18`). FINN's own ``bram_estimation`` picks the RAMB18 width from the depth alone; the two agree for
-a 1..36-bit-wide buffer (the only widths at SIMD = 1).
+(:func:`bram18`: one shape for the whole memory). FINN's own estimate for this generator
+(``ConvolutionInputGenerator_rtl.bram_estimation``) differs: it picks the RAMB18 width from the depth (<= 512 -> 36,
+.. > 8192 -> 1), stacks 16384-deep columns and lets the last, shallower part use a wider shape
+(:func:`bram18_finn_swg`); it is recorded beside ours, since neither is Vivado's mapping.
 """
 
 from __future__ import annotations
@@ -34,6 +36,25 @@ def bram18(words: int, bits: int, pe: int = 1, simd: int = 1) -> int:
     if width <= 0 or depth <= 0:
         return 0
     return min(math.ceil(width / w) * math.ceil(depth / d) for w, d in BRAM18_SHAPES)
+
+
+def _finn_width(depth: int) -> int:
+    for limit, width in ((512, 36), (1024, 18), (2048, 9), (4096, 4), (8192, 2)):
+        if depth <= limit:
+            return width
+    return 1
+
+
+def bram18_finn_swg(depth: int, width: int) -> int:
+    """RAMB18s of a ``depth`` x ``width``-bit sliding-window buffer as FINN's RTL generator estimates them (module
+    docstring): full 16384-deep columns of 1-bit blocks, the remainder at the width its own depth allows. (FINN's
+    formula also subtracts a column at exact multiples of 16384 deep, a quirk not followed here.)"""
+    if depth <= 0 or width <= 0:
+        return 0
+    full, rest = divmod(depth, 16384)
+    if full == 0:
+        return math.ceil(width / _finn_width(depth))
+    return full * width + (math.ceil(width / _finn_width(rest)) if rest else 0)
 
 
 def needs_window(kernel: tuple[int, int], strides: tuple[int, int], pads: tuple[int, ...]) -> bool:
@@ -61,6 +82,7 @@ class LineBuffer:
     depth: int  # words of `bits` (SIMD = 1)
     line_buffer_bits: int
     bram18: int
+    bram18_finn: int  # FINN's own estimate for the RTL sliding-window generator (bram18_finn_swg)
 
     def record(self) -> dict:
         d = asdict(self)
@@ -76,4 +98,5 @@ def line_buffer(node: str, kernel, strides, pads, in_shape: tuple[int, int, int]
     c, _, w = in_shape
     w_pad = w + pads[1] + pads[3]
     depth = window_depth(kernel, strides, w_pad, c)
-    return LineBuffer(node, kernel, strides, tuple(in_shape), w_pad, bits, depth, depth * bits, bram18(depth, bits))
+    return LineBuffer(node, kernel, strides, tuple(in_shape), w_pad, bits, depth, depth * bits, bram18(depth, bits),
+                      bram18_finn_swg(depth, bits))  # fmt: skip

@@ -191,6 +191,7 @@ def finn_check(model, rewrites: dict[str, Any] | None = None) -> dict[str, Any]:
         "line_buffers": lbs,
         "line_buffer_bits_total": sum(x["line_buffer_bits"] for x in lbs),
         "line_buffer_bram18_total": lb_b18,
+        "line_buffer_bram18_finn_total": sum(x["bram18_finn"] for x in lbs),
         "bram18_total_with_line_buffers": weights_b18 + lb_b18,
         "line_buffer_model": "FINN RTL ConvolutionInputGenerator (default style, SIMD = 1): ((K_h-1)*W_pad + K_w)"
         " * C words of the input's activation bits, + the stride pre-load; see murso_edge.budget.line_buffers",
