@@ -155,7 +155,9 @@ def int8_mixed(tmp_path_factory):
 def test_finn_ready_export_has_no_violation_and_the_same_poses(int8_mixed):
     """The rewritten graph: no Clip, no ReduceMean, every Quant after a Relu unsigned and not narrow (one bit fewer
     than the signed container), finn_check lists 0 violations; qonnx's executor on it equals onnxruntime on the
-    QCDQ artifact (measured 0.0 on two images; tolerance 1e-5 as test_mixed's qonnx parity)."""
+    QCDQ artifact (measured 0.0 on two images; tolerance 1e-5 as test_mixed's qonnx parity), and bit for bit
+    onnxruntime without graph optimizations (its QDQ -> QLinear fusion is the only thing that may differ: measured
+    3e-3 / 5e-2 on a real-size 8-bin graph, docs/mixed-precision.md)."""
     from qonnx.core.modelwrapper import ModelWrapper
 
     from murso_edge.export.backends.finn_ready import quant_params
@@ -180,6 +182,13 @@ def test_finn_ready_export_has_no_violation_and_the_same_poses(int8_mixed):
     )
     np.testing.assert_allclose(got["pos"], want[0], rtol=0, atol=1e-5)
     np.testing.assert_allclose(got["ori"], want[1], rtol=0, atol=1e-5)
+    # bit for bit against onnxruntime without its graph optimizations (no QLinear fusion: the same float ops)
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    plain = ort.InferenceSession(str(int8_mixed["qcdq"]), so, providers=["CPUExecutionProvider"])
+    plain_pos, plain_ori = plain.run(["pos", "ori"], {"image": x})
+    np.testing.assert_array_equal(got["pos"], plain_pos)
+    np.testing.assert_array_equal(got["ori"], plain_ori)
 
 
 @pytest.mark.slow
