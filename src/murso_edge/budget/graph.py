@@ -252,7 +252,8 @@ def input_activation_bits(idx: GraphIndex, name: str) -> int:
         signed, narrow = int(lo) < 0, int(int(lo) == -int(hi))
     relu6 = idx.producer.get(q.input[0])
     scale = idx.const(q.input[1])
-    if relu6 is not None and relu6.op_type == "Clip" and len(relu6.input) > 2 and scale is not None:
+    only_quants = relu6 is not None and all(u.op_type == "QuantizeLinear" for u in idx.users(relu6.output[0]))
+    if only_quants and relu6.op_type == "Clip" and len(relu6.input) > 2 and scale is not None:
         lo6, hi6 = idx.const(relu6.input[1]), idx.const(relu6.input[2])
         if lo6 is not None and hi6 is not None and lo6.size == 1 and float(lo6) == 0.0:
             folded, _ = relu6_fold(float(hi6), scale, bits, int(signed), narrow)

@@ -111,8 +111,6 @@ def reduce_mean_to_gap(model) -> list[str]:
 
 def fold_relu6_clips(model) -> tuple[list[dict], list[str]]:
     """Clip(0, hi) -> Relu with unsigned consumer Quants where exact; (rewrites, reasons a Clip was kept)."""
-    from qonnx.custom_op.registry import getCustomOp  # noqa: F401  (qonnx present: the caller imported it)
-
     folded, kept = [], []
     for clip in list(model.graph.node):
         if clip.op_type != "Clip":
