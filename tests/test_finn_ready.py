@@ -192,7 +192,7 @@ def test_finn_ready_export_has_no_violation_and_the_same_poses(int8_mixed):
 
 
 @pytest.mark.slow
-def test_line_buffers_in_the_check_and_the_gate_agree(int8_mixed):
+def test_line_buffers_in_the_check_and_the_gate_agree(int8_mixed, tmp_path):
     """finn_check's line buffers (read on the QONNX graph) equal budget.graph's (read on the QCDQ artifact, for the
     gate); the stem by hand: 3x3, stride 2, pad 1 on 3 x 40 x 64 at 8 bits (the image Quant): W = 66,
     ((2 * 66) + 3) * 3 = 405 words + (s_h - 1) * W - 9 = 57 pixels * 3 = 171 of stride pre-load = 576 words,
@@ -217,6 +217,14 @@ def test_line_buffers_in_the_check_and_the_gate_agree(int8_mixed):
     row = _pl_memory_check(rep, Limits(pl_memory_bytes_max="bram"), load_target("zu3eg"))[0]
     assert row["value"] == rep.param_bytes_packed + -(-rep.line_buffer_bits // 8) and row["limit"] == 950000
     assert _pl_memory_check(rep, Limits(), load_target("zu3eg")) == []
+    # the export seam's manifest carries the same figures as its one-look summary
+    from types import SimpleNamespace
+
+    from murso_edge.export.backends.qonnx import build
+
+    finn = build(SimpleNamespace(artifact=int8_mixed["qcdq"]), tmp_path).manifest["finn"]
+    assert finn == {"violations": 0, "bram18_weights": check["bram18_total"], "line_buffer_bits": rep.line_buffer_bits,
+                    "bram18_line_buffers": lb_blocks, "bram18_total": check["bram18_total"] + lb_blocks}  # fmt: skip
 
 
 def test_rewrite_kept_clip_is_named_in_the_check():

@@ -238,8 +238,17 @@ def build(job: Any, stage: Path) -> Any:
     from murso_edge.export.backends import BackendFiles
 
     write_qonnx(job.artifact, stage)
+    check = json.loads((stage / CHECK_FILE).read_text())
+    summary = {  # the bundle manifest's one-look summary of finn_check.json
+        "violations": len(check["violations"]),
+        "bram18_weights": check["bram18_total"],
+        "line_buffer_bits": check["line_buffer_bits_total"],
+        "bram18_line_buffers": check["line_buffer_bram18_total"],
+        "bram18_total": check["bram18_total_with_line_buffers"],
+    }
     return BackendFiles(
-        manifest={"model": QONNX_FILE, "finn_check": CHECK_FILE, "runtime": "FINN (qonnx QONNX graph)"},
+        manifest={"model": QONNX_FILE, "finn_check": CHECK_FILE, "runtime": "FINN (qonnx QONNX graph)",
+                  "finn": summary},  # fmt: skip
         decoding_in_graph=False,
         requirements=["qonnx (pip install qonnx) to execute it; FINN to build the programmable-logic design"],
     )
