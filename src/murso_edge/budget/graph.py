@@ -247,9 +247,10 @@ def input_activation_bits(idx: GraphIndex, name: str) -> int:
     zp = idx.const(q.input[2]) if len(q.input) > 2 and q.input[2] else None
     bits, signed, narrow = 8, zp is not None and zp.dtype == np.int8, 0
     if src is not q:
-        lo, hi = idx.const(src.input[1]), idx.const(src.input[2])
-        bits = int(np.ceil(np.log2(int(hi) - int(lo) + 1)))
-        signed, narrow = int(lo) < 0, int(int(lo) == -int(hi))
+        narrowed = qcdq_bits(idx, dq)  # None: a Clip with no constant scalar bounds (the container's 8 bits then)
+        if narrowed is not None:
+            lo, hi = int(idx.const(src.input[1])), int(idx.const(src.input[2]))
+            bits, signed, narrow = narrowed, lo < 0, int(lo == -hi)
     relu6 = idx.producer.get(q.input[0])
     scale = idx.const(q.input[1])
     only_quants = relu6 is not None and all(u.op_type == "QuantizeLinear" for u in idx.users(relu6.output[0]))
