@@ -81,6 +81,13 @@ elseif(MURSO_ARCH STREQUAL "x86_64")
     endforeach()
 endif()
 add_subdirectory("${NCNN_SOURCE_DIR}" ncnn EXCLUDE_FROM_ALL)
+# Cross-ISA parity (docs/deploy.md): the x86_64 build (SSE2, no FMA) and armv7 (VFPv3/NEON: vmla is not fused) round
+# every multiply and every add; on aarch64 GCC would contract a * b + c into one fused fmla (ncnn builds with -Ofast
+# -ffast-math, GNU dialect), so ncnn's floats there would differ from the others in the last bit. Given after ncnn's
+# own options, this wins. runner/patches/0002 takes the explicit vfmaq_f32 out of aarch64's Dequantize.
+if(MURSO_ARCH STREQUAL "aarch64")
+    target_compile_options(ncnn PRIVATE -ffp-contract=off)
+endif()
 
 # --- the program
 find_path(NLOHMANN_JSON_INCLUDE nlohmann/json.hpp PATHS /usr/include NO_CMAKE_FIND_ROOT_PATH REQUIRED)

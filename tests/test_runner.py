@@ -434,3 +434,77 @@ def test_armv7_build_under_qemu_matches_x86(runner_x86, fp32_bundle, images, tmp
             rows.setdefault(row[0], []).append(np.array([float(v) for v in row[1:]]))
     assert len(rows) == 8
     assert max(np.abs(a - b).max() for a, b in rows.values()) < 1e-4
+
+
+# The seed-3 test images (192x120, the reference model's scene) on which the armv7 build of the unpatched ncnn gave
+# other int8 poses than the x86_64 build, by up to 3e-2 in a quaternion component (max |dq| over the 96 images of
+# benchmarks/armv7_verify.sh; runner/patches/0001 is the fix), and two on which it agreed.
+INT8_SENSITIVE_IMAGES = (88, 77, 40, 21, 0, 1)
+
+
+@pytest.fixture(scope="session")
+def int8_armv7_bundle(tmp_path_factory) -> Path:
+    """recipes/int8-armv7.yaml's candidate (its own calibration, so its own scales), exported for armv7 through ncnn."""
+    pytest.importorskip("pnnx")
+    import yaml
+
+    root = Path(__file__).resolve().parents[1]
+    d = tmp_path_factory.mktemp("int8_armv7")
+    rec = yaml.safe_load((root / "recipes" / "int8-armv7.yaml").read_text())
+    rec["model"]["path"] = str(root / rec["model"]["path"])
+    rec["calibration"] = str(root / rec["calibration"])
+    rec["eval"] = {"data": "synthetic", "split": "test", "n": 8}  # the report's ESA is not what this test checks
+    rec["output"] = str(d / "q")
+    (d / "r.yaml").write_text(yaml.safe_dump(rec))
+    for cmd in (
+        ["quantize", "--recipe", str(d / "r.yaml")],
+        ["export", "--recipe", str(d / "r.yaml"), "--backend", "ncnn", "--arch", "armv7", "--out", str(d / "B")],
+    ):
+        r = subprocess.run([sys.executable, "-m", "murso_edge.cli.main", *cmd], capture_output=True, text=True)
+        assert r.returncode == 0, r.stdout + r.stderr
+    return d / "B"
+
+
+@pytest.fixture(scope="session")
+def sensitive_images(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("syn96")
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run(
+        [sys.executable, "-m", "murso_edge.cli.main", "synth", "--out", str(out), "--n", "96", "--seed", "3"]
+        + ["--size", "192x120", "--ext", "png", "--split", "test"]
+        + ["--scene-from", str(root / "models" / "reference-8bins.pt")],
+        check=True,
+        capture_output=True,
+    )
+    keep = out / "keep"
+    keep.mkdir()
+    for i in INT8_SENSITIVE_IMAGES:
+        name = f"syn003_{i:07d}.png"
+        shutil.copy(out / "images" / "test" / name, keep / name)
+    return keep
+
+
+def test_armv7_int8_under_qemu_matches_x86(runner_x86, int8_armv7_bundle, sensitive_images, tmp_path):
+    """Issue 24's criterion on the images where the unpatched build failed it: the Cortex-A9 build's int8 poses are
+    the x86_64 build's within 1e-4 (same bundle; measured: bit-identical CSVs after runner/patches/0001)."""
+    if shutil.which("qemu-arm-static") is None:
+        pytest.skip("qemu-arm-static not installed (apt install qemu-user-static)")
+    arm = built_runner("armv7")
+    x86, a9 = tmp_path / "x86.csv", tmp_path / "a9.csv"
+    common = ("--bundle", str(int8_armv7_bundle), "--images", str(sensitive_images), "--threads", "1")
+    assert _run(runner_x86, *common, "--out", str(x86)).returncode == 0
+    r = subprocess.run(
+        ["qemu-arm-static", "-cpu", "cortex-a9", str(arm), *common, "--out", str(a9)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr
+    rows: dict[str, list[np.ndarray]] = {}
+    for path in (x86, a9):
+        for row in csv.reader(path.read_text().splitlines()):
+            rows.setdefault(row[0], []).append(np.array([float(v) for v in row[1:]]))
+    assert len(rows) == len(INT8_SENSITIVE_IMAGES)
+    diff = {k: float(np.abs(a - b).max()) for k, (a, b) in rows.items()}
+    assert max(diff.values()) < 1e-4, diff
+    assert np.ptp(np.stack([v[0] for v in rows.values()])[:, :4], axis=0).max() > 0.05  # real, varied poses

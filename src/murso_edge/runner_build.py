@@ -8,6 +8,11 @@ API names its URL) rather than with pip, which refuses it: its ``setup.py`` stam
 Each architecture is one CMake build tree, ``build/runner-<arch>``, reused by later builds (a second build of the
 same tree compiles nothing). The cross toolchain files are ``runner/toolchains/*.toolchain.cmake``: armv7 is the
 Zynq-7000's Cortex-A9 (VFPv3 + NEON, no VFPv4), aarch64 the Zynq UltraScale+'s Cortex-A53 (ARMv8.0).
+
+Our own patches of ncnn, ``runner/patches/*.patch`` (each says what it fixes), apply to the unpacked tree after the
+sha256 check, in name order, with ``patch -p1``; the stamp beside the tree records the archive's hash and each patch's,
+so an edited, added or removed patch re-unpacks the pristine source. They make the ARM int8 kernels compute the same
+floats as the x86 build that is the host's reference (docs/deploy.md, "Cross-ISA parity").
 :func:`runner_binary` is what the exporter calls to copy a built program into a bundle.
 """
 
@@ -34,6 +39,7 @@ NCNN_SDIST_BYTES = 5485264
 REGISTRY_JSON = ("https://pypi.org/pypi/ncnn/{version}/json", "https://pypi.org/pypi/ncnn/json")
 REPO_ROOT = Path(__file__).resolve().parents[2]
 RUNNER_SOURCE = REPO_ROOT / "runner"
+PATCH_DIR = RUNNER_SOURCE / "patches"
 BUILD_ROOT = REPO_ROOT / "build"
 PROGRAM = "murso-run"
 
@@ -97,6 +103,8 @@ def missing_tools(arch: str) -> list[str]:
         missing.append(f"{a.cxx} (apt install {a.packages.split()[0]})")
     if not Path("/usr/include/nlohmann/json.hpp").is_file():
         missing.append("nlohmann/json.hpp (apt install nlohmann-json3-dev)")
+    if ncnn_patches() and shutil.which("patch") is None:
+        missing.append("patch (apt install patch)")
     if not (Path("/usr/lib") / a.triplet / "libsodium.a").is_file():
         missing.append(f"libsodium.a for {a.triplet} (apt install {a.packages.split()[-1]})")
     return missing
@@ -108,6 +116,19 @@ def _sha256(path: Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def ncnn_patches() -> list[Path]:
+    """Our patches of ncnn's source (``runner/patches/*.patch``), in the order they apply."""
+    return sorted(PATCH_DIR.glob("*.patch")) if PATCH_DIR.is_dir() else []
+
+
+def source_stamp(patches: list[Path] | None = None) -> str:
+    """What an unpacked tree must have been made from: the sdist's pinned sha256 and each applied patch's sha256."""
+    patches = ncnn_patches() if patches is None else patches
+    return json.dumps(
+        {"sdist_sha256": NCNN_SDIST_SHA256, "patches": {p.name: _sha256(p) for p in patches}}, sort_keys=True
+    )
 
 
 def _sdist_url() -> str:
@@ -132,14 +153,17 @@ def fetch_ncnn_source(cache: Path | None = None) -> Path:
     """ncnn's source tree, unpacked from the pinned sdist into ``cache`` (default ``build/ncnn-src``).
 
     The archive is kept beside the tree and re-checked on every call; a tree is only used if a stamp file says it was
-    unpacked from the archive with the pinned hash. Unpacking uses tarfile's ``data`` filter (no links out of the
-    tree, no absolute paths, no device files).
+    unpacked from the archive with the pinned hash and patched with exactly today's ``runner/patches`` (else it is
+    unpacked again). Unpacking uses tarfile's ``data`` filter (no links out of the tree, no absolute paths, no device
+    files).
     """
     cache = cache or BUILD_ROOT / "ncnn-src"
     cache.mkdir(parents=True, exist_ok=True)
     tree = cache / f"ncnn-{NCNN_VERSION}"
     stamp = cache / f"ncnn-{NCNN_VERSION}.unpacked"
-    if tree.is_dir() and stamp.is_file() and stamp.read_text().strip() == NCNN_SDIST_SHA256:
+    patches = ncnn_patches()
+    want = source_stamp(patches)
+    if tree.is_dir() and stamp.is_file() and stamp.read_text().strip() == want:
         return tree
     archive = cache / NCNN_SDIST
     if not archive.is_file() or _sha256(archive) != NCNN_SDIST_SHA256:
@@ -162,7 +186,15 @@ def fetch_ncnn_source(cache: Path | None = None) -> Path:
         tf.extractall(cache, filter="data")
     if not (tree / "src" / "net.h").is_file():
         raise UserError(f"{archive}: does not unpack to ncnn-{NCNN_VERSION}/src (not ncnn's sdist?)")
-    stamp.write_text(NCNN_SDIST_SHA256 + "\n")
+    for p in patches:
+        r = subprocess.run(
+            ["patch", "-p1", "--forward", "--batch", "-d", str(tree), "-i", str(p)], capture_output=True, text=True
+        )
+        if r.returncode != 0:
+            shutil.rmtree(tree, ignore_errors=True)  # never leave a half-patched tree behind
+            why = (r.stdout + r.stderr).strip().splitlines()[-1:] or [""]
+            raise UserError(f"{p}: does not apply to ncnn {NCNN_VERSION}'s source: {why[0][:200]}")
+    stamp.write_text(want + "\n")
     return tree
 
 
@@ -204,6 +236,8 @@ def build_runner(arch: str, jobs: int | None = None, root: Path | None = None) -
     if a.toolchain:
         configure.append(f"-DCMAKE_TOOLCHAIN_FILE={RUNNER_SOURCE / 'toolchains' / a.toolchain}")
     _run(configure, log)
+    # what this tree is built from, beside the program: the pinned sdist and the patches applied to it
+    (out / "ncnn-source.json").write_text(json.dumps(json.loads(source_stamp()), indent=2) + "\n")
     _run(["cmake", "--build", str(out), "--target", PROGRAM, "-j", str(jobs or os.cpu_count() or 1)], log)
     binary = runner_binary(arch, root)
     if binary is None:
