@@ -83,7 +83,11 @@ ql, tl = np.stack([lab[n][0] for n in names]), np.stack([lab[n][1] for n in name
 r_x86, r_arm = esa_score(ql, tl, qx, tx), esa_score(ql, tl, qa, ta)
 esa_rel = (r_arm["esa"] - r_x86["esa"]) / r_x86["esa"]
 se = paired_se_rel(r_arm["per_image"]["score"], r_x86["per_image"]["score"])
-angle = np.rad2deg(2 * np.arccos(np.clip(np.abs((qa * qx).sum(1)), 0.0, 1.0)))  # between the two runs, per image
+# the rotation angle between the two runs, per image: 4 asin(|qa - s qx| / 2) for unit quaternions (s the sign that
+# makes them agree), which is 0 for equal poses (2 acos(|qa . qx|) is not: the CSV's 8 decimals leave |q| != 1)
+ua, ux = qa / np.linalg.norm(qa, axis=1, keepdims=True), qx / np.linalg.norm(qx, axis=1, keepdims=True)
+s = np.where((ua * ux).sum(1, keepdims=True) < 0, -1.0, 1.0)
+angle = np.rad2deg(4 * np.arcsin(np.clip(np.linalg.norm(ua - s * ux, axis=1) / 2, 0.0, 1.0)))
 
 
 def peak_rss_kb(path: Path) -> int:
@@ -124,8 +128,7 @@ for k, v in out.items():
 ok = out["max_abs_quaternion_diff"] <= 1e-4 and out["max_abs_position_diff_m"] <= 1e-4 and abs(esa_rel) <= 1e-3
 print("PASS" if ok else "FAIL", "(poses within 1e-4 in every component, ESA within 0.1 %)")
 print("(peak RSS and time under emulation include qemu; the time is not a board figure)")
-print("(int8: ncnn's ARM and x86 kernels can differ in the last bit of a dequantised value (armv7 NEON divides by")
-print(" reciprocal steps), and a value next to a requantisation boundary then rounds to the neighbouring integer on one")
-print(" ISA and propagates; see the angle and ESA lines)")
+print("(int8: a float one ulp off next to a rounding boundary becomes the neighbouring int8 code in the next layer and")
+print(" propagates; runner/patches make the armv7 kernels compute the x86 build's floats: docs/deploy.md section 3.5)")
 sys.exit(0 if ok else 1)
 EOF
