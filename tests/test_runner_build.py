@@ -82,6 +82,8 @@ def test_our_patches_apply_after_the_check_and_an_edited_patch_re_unpacks(monkey
     _fake_sdist(tmp_path / "cache", monkeypatch)
     tree = runner_build.fetch_ncnn_source(tmp_path / "cache")
     assert (tree / "src" / "layer" / "a.cpp").read_text() == "int x = 2;\n"
+    # unpacked files carry the time of unpacking, not the archive's (1970 here), so make rebuilds from them
+    assert (tree / "src" / "net.h").stat().st_mtime > 1e9
     stamp = json.loads((tmp_path / "cache" / f"ncnn-{runner_build.NCNN_VERSION}.unpacked").read_text())
     assert stamp["sdist_sha256"] == runner_build.NCNN_SDIST_SHA256 and list(stamp["patches"]) == ["0001-x.patch"]
     assert runner_build.fetch_ncnn_source(tmp_path / "cache") == tree  # up to date: not patched twice

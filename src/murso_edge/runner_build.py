@@ -186,6 +186,11 @@ def fetch_ncnn_source(cache: Path | None = None) -> Path:
         tf.extractall(cache, filter="data")
     if not (tree / "src" / "net.h").is_file():
         raise UserError(f"{archive}: does not unpack to ncnn-{NCNN_VERSION}/src (not ncnn's sdist?)")
+    # the archive's own mtimes are older than objects a build tree may hold from a since-removed patch: stamp every
+    # file with now, so that make recompiles from the source as it is
+    for f in tree.rglob("*"):
+        if f.is_file():
+            os.utime(f)
     for p in patches:
         r = subprocess.run(
             ["patch", "-p1", "--forward", "--batch", "-d", str(tree), "-i", str(p)], capture_output=True, text=True
