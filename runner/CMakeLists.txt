@@ -84,7 +84,8 @@ add_subdirectory("${NCNN_SOURCE_DIR}" ncnn EXCLUDE_FROM_ALL)
 # Cross-ISA parity (docs/deploy.md): the x86_64 build (SSE2, no FMA) and armv7 (VFPv3/NEON: vmla is not fused) round
 # every multiply and every add; on aarch64 GCC would contract a * b + c into one fused fmla (ncnn builds with -Ofast
 # -ffast-math, GNU dialect), so ncnn's floats there would differ from the others in the last bit. Given after ncnn's
-# own options, this wins. runner/patches/0002 takes the explicit vfmaq_f32 out of aarch64's Dequantize.
+# own options, this wins. runner/patches/0002 and 0003 take the explicit fused multiply-adds out of aarch64's
+# Dequantize and of the stem conv's kernel.
 if(MURSO_ARCH STREQUAL "aarch64")
     target_compile_options(ncnn PRIVATE -ffp-contract=off)
 endif()
