@@ -5,7 +5,7 @@
 #
 # A documented manual / nightly check, not part of the test suite (tests/test_runner.py has a small armv7 case).
 # Nothing is installed in a sysroot: murso-run is one static executable, so qemu runs it as is.
-# Needs: cmake, g++, g++-arm-linux-gnueabihf (or g++-aarch64-linux-gnu), libsodium-dev for each arch,
+# Needs: cmake, patch, g++, g++-arm-linux-gnueabihf (or g++-aarch64-linux-gnu), libsodium-dev for each arch,
 # nlohmann-json3-dev, qemu-user-static, binutils (readelf), file, /usr/bin/time (Debian package `time`).
 #
 # usage: benchmarks/armv7_verify.sh BUNDLE IMAGES LABELS [ARCH] [WORKDIR]
