@@ -11,8 +11,8 @@ Zynq-7000's Cortex-A9 (VFPv3 + NEON, no VFPv4), aarch64 the Zynq UltraScale+'s C
 
 Our own patches of ncnn, ``runner/patches/*.patch`` (each says what it fixes), apply to the unpacked tree after the
 sha256 check, in name order, with ``patch -p1``; the stamp beside the tree records the archive's hash and each patch's,
-so an edited, added or removed patch re-unpacks the pristine source. They make the ARM int8 kernels compute the same
-floats as the x86 build that is the host's reference (docs/deploy.md, "Cross-ISA parity").
+so an edited, added or removed patch re-unpacks the pristine source. They make the ARM builds compute the same
+floats as the x86_64 build, the host's reference (docs/deploy.md section 3.5, "Cross-ISA parity").
 :func:`runner_binary` is what the exporter calls to copy a built program into a bundle.
 """
 
