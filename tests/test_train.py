@@ -416,3 +416,14 @@ def test_training_and_the_qat_exponent_search_score_one_distillation_loss():
     assert margin > 0.05 * searched  # the term the old search left out is not negligible on this batch
     assert searched == pytest.approx(old + margin, rel=1e-6)
     print(f"distill: engine {logged['distill']:.6f} search {searched:.6f} old search {old:.6f} margin {margin:.6f}")
+
+
+def test_a_total_that_is_not_a_whole_number_of_batches_ends_with_model_pt(tmp_path):
+    """18 images at batch 4 is 4 whole steps (16 images): the run ends there, validates and writes model.pt
+    (it used to stop at 16 with only last.pt, never reaching 18)."""
+    out = train(_recipe(tmp_path / "a", total_images=18, val_every_images=100))
+    assert out.name == "model.pt" and out.is_file()
+    _, meta = load_checkpoint(out)
+    assert meta.training["images_seen"] == 16
+    log = (tmp_path / "a" / "log.csv").read_text().splitlines()
+    assert len(log) == 2 and log[1].startswith("16,")  # header + the final validation row

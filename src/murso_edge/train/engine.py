@@ -125,6 +125,13 @@ def crossed(before: int, after: int, every: int) -> bool:
     return every > 0 and after // every > before // every
 
 
+def planned_images(total_images: int, step_images: int) -> int:
+    """The images a run of ``total_images`` trains on: whole optimiser steps only, so a total that is not a multiple
+    of the global batch ends (final validation, ``model.pt``) at the last whole step instead of never reaching its
+    total (a 30,000-image recipe at batch 32 stopped at 29,984 with only a resumable state)."""
+    return total_images - total_images % step_images if total_images >= step_images else total_images
+
+
 def fit(
     model: torch.nn.Module,
     data: Dataset,
@@ -149,16 +156,17 @@ def fit(
     state = state or FitState()
     hooks = hooks or FitHooks()
     train_mode = train_mode or (lambda m: m.train())
-    total_images, batch_size, head, device = run.total_images, run.batch_size, run.head, run.device
-    stop_at = min(total_images, stop_at or total_images)
+    batch_size, head, device = run.batch_size, run.head, run.device
     start = state.images_seen
     rank, size = world()
     step_images = batch_size * size  # images per optimiser step over all ranks
+    total_images = planned_images(run.total_images, step_images)
+    stop_at = min(total_images, stop_at or total_images)
     n_steps = max(0, (stop_at - start) // step_images)
-    if total_images < step_images:
+    if run.total_images < step_images:
         # every step takes a whole global batch: fewer images than that would silently train nothing
         raise UserError(
-            f"images: {total_images} is less than one global batch ({batch_size} per rank x {size} ranks); "
+            f"images: {run.total_images} is less than one global batch ({batch_size} per rank x {size} ranks); "
             "the run would take no optimiser step"
         )
     net = model

@@ -35,7 +35,7 @@ from murso_edge.model.checkpoint import (
     save_checkpoint,
 )
 from murso_edge.model.ursonet import MobileURSONet, encode_position
-from murso_edge.train.engine import FitHooks, FitRun, FitState, fit, make_optimizer
+from murso_edge.train.engine import FitHooks, FitRun, FitState, fit, make_optimizer, planned_images
 from murso_edge.train.recipe import TrainRecipe
 
 
@@ -234,7 +234,7 @@ def train(
         meta.training = {**_training_meta(recipe, state), "distributed": ranks_weight_sha256(model)}
         if rank != 0:
             return last
-    if state.images_seen >= recipe.total_images:
+    if state.images_seen >= planned_images(recipe.total_images, recipe.batch_size * size):
         meta.training = {
             **_training_meta(recipe, state),
             **({"distributed": meta.training["distributed"]} if size > 1 else {}),
