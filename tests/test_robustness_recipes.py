@@ -1,0 +1,52 @@
+"""recipes/robustness/*.yaml are copies of shipped recipes pointed at the broad models (recipes have no include):
+each must stay the shipped recipe with only model.path, name and output changed, so a row of docs/robustness.md's
+broad-model table is the shipped recipe's figure on the new model, and the copy cannot drift from it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+COPIES = {
+    "int8-broad-8bins.yaml": ("int8.yaml", "models/broad-8bins.pt"),
+    "qat-int8-broad-8bins.yaml": ("qat-int8.yaml", "models/broad-8bins.pt"),
+    "qat-int8-per-tensor-broad-8bins.yaml": ("qat-int8-per-tensor.yaml", "models/broad-8bins.pt"),
+    "qat-int8-pow2-broad-8bins.yaml": ("qat-int8-pow2.yaml", "models/broad-8bins.pt"),
+    "prune-broad-16bins.yaml": ("prune-16bins.yaml", "models/broad-16bins.pt"),
+    "int8-broad-16bins-pruned.yaml": ("int8-16bins-pruned.yaml", "out/robustness/prune-broad-16bins/model.pt"),
+}
+
+
+def test_every_robustness_recipe_is_listed():
+    assert sorted(p.name for p in (ROOT / "recipes" / "robustness").glob("*.yaml")) == sorted(COPIES)
+
+
+@pytest.mark.parametrize("name", sorted(COPIES))
+def test_copy_differs_from_the_shipped_recipe_in_model_name_and_output_only(name):
+    shipped_name, model = COPIES[name]
+    copy = yaml.safe_load((ROOT / "recipes" / "robustness" / name).read_text())
+    shipped = yaml.safe_load((ROOT / "recipes" / shipped_name).read_text())
+    stem = name.removesuffix(".yaml")
+    assert copy["model"] == {**shipped["model"], "path": model}
+    assert copy["name"] == stem and copy["output"] == f"out/robustness/{stem}"
+    rest = {k: v for k, v in copy.items() if k not in ("model", "name", "output")}
+    assert rest == {k: v for k, v in shipped.items() if k not in ("model", "name", "output")}
+
+
+def test_pruned_int8_copy_reads_what_the_prune_copy_saves():
+    prune = yaml.safe_load((ROOT / "recipes" / "robustness" / "prune-broad-16bins.yaml").read_text())
+    int8 = yaml.safe_load((ROOT / "recipes" / "robustness" / "int8-broad-16bins-pruned.yaml").read_text())
+    assert prune["save_model"] is True
+    assert int8["model"]["path"] == f"{prune['output']}/model.pt"
+    assert int8["model"]["bins"] == prune["model"]["bins"] == 16
+
+
+@pytest.mark.parametrize("name", sorted(COPIES))
+def test_copy_parses(name):
+    from murso_edge.pipeline.recipe import load_recipe
+
+    r = load_recipe(ROOT / "recipes" / "robustness" / name)
+    assert r.eval.shift is not None and r.eval.n >= 500
