@@ -11,7 +11,8 @@ independent sets). The dotted lines are G = 1, 2 and 5.
         models/broad-16bins.card.json out/int8/report.json out/int8-armv7/report.json
 
 ``rows OUT.jsonl REPORT...`` keeps what the robustness table needs from compression reports (out/ is not committed):
-one JSON line per model of each report (the baseline and every candidate but ``fp32``), with the in-domain ESA and
+one JSON line per model of each report (the baseline and every candidate but ``fp32``, which is kept where the
+recipe saves its working model: the pruned float model), with the in-domain ESA and
 degradation, every set's ESA and degradation (paired SEs), the shifted mean and G; it prints the markdown table of
 docs/robustness.md. Such a rows file is then a plot input like a report (one point per line):
 
@@ -52,7 +53,8 @@ def jsonl_point(path: Path) -> list[tuple[str, float, float, float, float]]:
 
 def report_rows(path: Path) -> list[dict]:
     """One row per model of a compression report with shifted sets: the baseline (``candidate: float``) and every
-    candidate but ``fp32`` (the float model again, in onnxruntime)."""
+    candidate but ``fp32`` (the float model again, in onnxruntime), unless the recipe saves the model it made
+    (``save_model``: ``fp32`` is then the pruned and fine-tuned float model, the recipe's product)."""
     r = json.loads(path.read_text())
     s = r.get("shift_summary")
     if not s:
@@ -69,8 +71,8 @@ def report_rows(path: Path) -> list[dict]:
     }  # fmt: skip
     rows = [{"recipe": (r.get("recipe") or {}).get("name", path.parent.name), "candidate": "float", **base}]
     for c, e in r["candidates"].items():
-        if c == "fp32":
-            continue
+        if c == "fp32" and "saved_model" not in r:
+            continue  # the input model again (folded, or bias-corrected), unless the recipe's product (pruned)
         d = e["degradation"]
         sets = {}
         for k, v in shift.items():
@@ -136,6 +138,12 @@ def table(rows: list[dict]) -> str:
 
 def write_rows(out: Path, reports: list[Path]) -> None:
     rows = [row for p in reports for row in report_rows(p)]
+    seen = set()
+    for row in rows:  # a float input that an earlier row already is (same model, same images): one point
+        key = (round(row["esa"], 4), round(row["mean_shift_esa"], 4))
+        if row["candidate"] == "float" and key in seen:
+            row["plot"] = False
+        seen.add(key)
     out.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
     print(table(rows))
     print(f"wrote {out}")
@@ -161,7 +169,7 @@ def main() -> None:
             pts += jsonl_point(f)
         else:
             pts += report_points(f)
-    fig, ax = plt.subplots(figsize=(7, 5))
+    fig, ax = plt.subplots(figsize=(11, 5))
     for i, (label, x, xe, y, ye) in enumerate(pts):
         ax.errorbar(x, y, xerr=xe, yerr=ye, fmt="o", color=f"C{i % 10}", label=f"{label}: {x:.3f} / {y:.3f}")
         print(f"{label}\tin-domain {x:.4f} +- {xe:.4f}\tshifted mean {y:.4f} +- {ye:.4f}\tG {y / x:.2f}")
@@ -176,7 +184,7 @@ def main() -> None:
         title="Robustness: in-domain vs shifted ESA (lower is better)",
     )
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     print(f"wrote {out}")
