@@ -187,11 +187,31 @@ def _held_out_seeds(recipe: Any) -> dict[int, str]:
     from murso_edge.data.synthetic import SPLIT_SEEDS
 
     taken = {SPLIT_SEEDS["train"]: "the reference training stream", SPLIT_SEEDS["calib"]: "calibration"}
+    cal = getattr(recipe, "calibration", None)
+    cal_seed = _calibration_seed(cal) if cal else None
+    if cal_seed is not None:  # a calibration file may render another seed than the calib split's
+        taken.setdefault(cal_seed, f"the calibration images ({cal})")
     for i, s in enumerate(getattr(recipe, "stages", [])):
         data = getattr(s, "data", None)
         if data is not None and hasattr(data, "train_seed"):
             taken.setdefault(data.train_seed, f"stage {i}'s fine-tuning images")
     return taken
+
+
+def _calibration_seed(path: str) -> int | None:
+    """The seed a synthetic calibration file renders (its ``seed``, else its split's); None for a SPEED list or a
+    file that does not load (the runner reports that one, naming the file)."""
+    from murso_edge.compress.calibration import CalibrationSet
+    from murso_edge.config import load_config
+    from murso_edge.data.synthetic import SPLIT_SEEDS
+
+    try:
+        cs = load_config(CalibrationSet, path)
+    except UserError:
+        return None
+    if cs.kind != "synthetic":
+        return None
+    return cs.seed if cs.seed is not None else SPLIT_SEEDS.get(cs.split)
 
 
 def resolve_shift_sets(recipe: Any, recipe_path: Path | str | None = None) -> list[ShiftSet]:
