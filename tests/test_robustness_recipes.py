@@ -50,3 +50,16 @@ def test_copy_parses(name):
 
     r = load_recipe(ROOT / "recipes" / "robustness" / name)
     assert r.eval.shift is not None and r.eval.n >= 500
+
+
+def test_stem_ablation_starts_as_the_per_tensor_qat_recipe():
+    """Its ``ptq-per-tensor`` twin must be the QAT recipe's (docs/robustness.md compares them as one artifact)."""
+    path = ROOT / "recipes" / "robustness" / "ablation" / "stem-per-tensor-broad-8bins.yaml"
+    abl = yaml.safe_load(path.read_text())
+    qat = yaml.safe_load((ROOT / "recipes" / "qat-int8-per-tensor.yaml").read_text())
+    assert abl["stages"][:3] == qat["stages"][:3] and abl["calibration"] == qat["calibration"]
+    assert abl["model"] == {**qat["model"], "path": "models/broad-8bins.pt"} and abl["seed"] == qat["seed"]
+    from murso_edge.pipeline.recipe import load_recipe
+
+    r = load_recipe(path)
+    assert [s.keep_float for s in r.stages[2:]] == [[], ["features.0.0"], []]
