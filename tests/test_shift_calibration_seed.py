@@ -45,3 +45,17 @@ def test_other_seeds_and_speed_lists_pass(tmp_path):
     # the shipped calibration file renders the calib split (seed 2), refused as before
     with pytest.raises(UserError, match=r"seed 2 renders the poses of calibration"):
         _resolve(tmp_path, {"kind": "synthetic", "n": 4}, 2)
+
+
+def test_eval_seed_of_a_calibration_file_with_its_own_seed_is_refused(tmp_path):
+    """The in-domain ``eval.seed`` follows the same rule as the shift sets: not the calibration file's seed."""
+    cal = tmp_path / "cal.yaml"
+    cal.write_text(yaml.safe_dump({"kind": "synthetic", "n": 4, "seed": 7}))
+    p = tmp_path / "r.yaml"
+    rec = {"format_version": 2, "stages": [{"kind": "fold_bn"}], "calibration": str(cal), "eval": {"n": 8, "seed": 7}}
+    p.write_text(yaml.safe_dump(rec))
+    with pytest.raises(UserError, match=r"r.yaml.*eval.seed 7 renders the calibration images \(.*cal.yaml\)"):
+        load_recipe(p)
+    rec["eval"]["seed"] = 8
+    p.write_text(yaml.safe_dump(rec))
+    assert load_recipe(p).eval.seed == 8

@@ -118,13 +118,9 @@ class Recipe(BaseModel):
         seed = self.eval.seed
         if seed is None:
             return self
-        from murso_edge.data.synthetic import SPLIT_SEEDS
+        from murso_edge.pipeline.shift import held_out_seeds
 
-        taken = {SPLIT_SEEDS["train"]: "the reference training stream", SPLIT_SEEDS["calib"]: "calibration"}
-        for i, s in enumerate(self.stages):
-            data = getattr(s, "data", None)
-            if data is not None and hasattr(data, "train_seed"):
-                taken.setdefault(data.train_seed, f"stage {i}'s fine-tuning images")
+        taken = held_out_seeds(self)  # the shift sets' rule: training, calibration (its file's seed) and fine-tuning
         if seed in taken:
             raise ValueError(f"eval.seed {seed} renders {taken[seed]}: evaluation images must be held out")
         return self

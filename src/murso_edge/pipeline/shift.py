@@ -181,7 +181,7 @@ def _read_eval_set_file(path: str, where: str) -> EvalSetFile:
         raise UserError(_format_validation(path, err)) from None
 
 
-def _held_out_seeds(recipe: Any) -> dict[int, str]:
+def held_out_seeds(recipe: Any) -> dict[int, str]:
     """Seeds whose poses a shift set must not render: the training stream, calibration, fine-tuning images (the
     pose is drawn first from the seed, so another scene with the same seed shows the same poses)."""
     from murso_edge.data.synthetic import SPLIT_SEEDS
@@ -232,7 +232,7 @@ def resolve_shift_sets(recipe: Any, recipe_path: Path | str | None = None) -> li
         doc = _read_eval_set_file(e.include, _field(where, "include"))
         flat += [(s, f"{e.include}: field 'sets.{j}'", e.n) for j, s in enumerate(doc.sets)]
     seen: dict[str, str] = {}
-    taken = _held_out_seeds(recipe)
+    taken = held_out_seeds(recipe)
     out: list[ShiftSet] = []
     for e, where, n_over in flat:
         assert e.name is not None  # the schema requires it outside includes
