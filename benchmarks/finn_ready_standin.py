@@ -68,8 +68,11 @@ def main() -> None:
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     plain = ort.InferenceSession(str(qcdq), so, providers=["CPUExecutionProvider"]).run(["pos", "ori"], {"image": x})
     fused = ort.InferenceSession(str(qcdq), providers=["CPUExecutionProvider"]).run(["pos", "ori"], {"image": x})
-    for label, ref in (("qonnx before the rewrite", (before["pos"], before["ori"])),
-                       ("onnxruntime, no graph optimizations", plain), ("onnxruntime, default session", fused)):
+    for label, ref in (
+        ("qonnx before the rewrite", (before["pos"], before["ori"])),
+        ("onnxruntime, no graph optimizations", plain),
+        ("onnxruntime, default session", fused),
+    ):
         print(f"max |rewritten - {label}|: pos {np.abs(got['pos'] - ref[0]).max():.3g}, "
               f"ori {np.abs(got['ori'] - ref[1]).max():.3g}")  # fmt: skip
 

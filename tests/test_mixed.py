@@ -322,8 +322,18 @@ def test_mixed_precision_stage_end_to_end(tmp_path, tiny_checkpoint):
     assert cand["param_bytes_packed"] == analyse(art).param_bytes_packed <= 1_500_000 < cand["param_bytes"]
     ctl = rep["stages"][0]["details"]["mixed"]["accuracy_control"]
     assert isinstance(ctl["met"], bool) and ctl["rounds"][0]["val"]["n"] == 8
-    r = CliRunner().invoke(app, ["gate", "--report", str(tmp_path / "out" / "report.json"), "--target", "zu3eg",
-                                 "--budget", str(Path(__file__).parents[1] / "recipes/budgets/fpga-bram.yaml")])
+    r = CliRunner().invoke(
+        app,
+        [
+            "gate",
+            "--report",
+            str(tmp_path / "out" / "report.json"),
+            "--target",
+            "zu3eg",
+            "--budget",
+            str(Path(__file__).parents[1] / "recipes/budgets/fpga-bram.yaml"),
+        ],
+    )
     gate_json = tmp_path / "out" / "gate-zu3eg" / "gate.json"
     gate = [c for c in json.loads(gate_json.read_text())["checks"] if c["id"] == "param_bytes"]
     assert gate[0]["value"] == cand["param_bytes_packed"] and gate[0]["limit"] == 950000, r.output

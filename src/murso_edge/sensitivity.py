@@ -148,10 +148,12 @@ def input_ranges(model: MobileURSONet, images: Images, batch_size: int) -> dict[
     hooks = []
     for name, m in model.named_modules():
         if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear)):
+
             def hook(mod, args, name=name):
                 lo, hi = float(args[0].min()), float(args[0].max())
                 r = ranges.setdefault(name, [lo, hi])
                 r[0], r[1] = min(r[0], lo), max(r[1], hi)
+
             hooks.append(m.register_forward_pre_hook(hook))
     try:
         _predict(model, images, batch_size)
@@ -273,8 +275,11 @@ def table_markdown(result: dict[str, Any]) -> str:
         cells = []
         for w, b in keys:
             r = by.get((layer, w, b))
-            cells.append("" if r is None else
-                         f"{100 * r['rest']['esa_rel']:+.2f} ({100 * r['rest']['esa_rel_se']:.2f}), {r['flips']}")
+            cells.append(
+                ""
+                if r is None
+                else f"{100 * r['rest']['esa_rel']:+.2f} ({100 * r['rest']['esa_rel_se']:.2f}), {r['flips']}"
+            )
         lines.append(f"| {layer} | {by[(layer, *keys[0])]['params']:,} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

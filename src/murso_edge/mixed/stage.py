@@ -208,8 +208,10 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
         say(f"mixed_precision: val ESA change {100 * change['esa_rel']:+.2f} % > {100 * cfg.max_esa_rel:.2f} %: "
             f"raising {', '.join(lowered[: control.raise_per_round])}")  # fmt: skip
     if cfg.max_esa_rel is not None and not met:
-        say(f"mixed_precision: max_esa_rel {cfg.max_esa_rel} NOT met (validation change "
-            f"{100 * change['esa_rel']:+.2f} % +- {100 * change['esa_rel_se']:.2f} after {len(rounds)} QAT runs)")
+        say(
+            f"mixed_precision: max_esa_rel {cfg.max_esa_rel} NOT met (validation change "
+            f"{100 * change['esa_rel']:+.2f} % +- {100 * change['esa_rel_se']:.2f} after {len(rounds)} QAT runs)"
+        )
     torch_metrics = ctx.evaluate_torch(fq, f"{name} (torch fake-quant)")
     path = ctx.stage_dir / artifact_filename(name)
 

@@ -247,8 +247,12 @@ def build(job: Any, stage: Path) -> Any:
         "bram18_total": check["bram18_total_with_line_buffers"],
     }
     return BackendFiles(
-        manifest={"model": QONNX_FILE, "finn_check": CHECK_FILE, "runtime": "FINN (qonnx QONNX graph)",
-                  "finn": summary},  # fmt: skip
+        manifest={
+            "model": QONNX_FILE,
+            "finn_check": CHECK_FILE,
+            "runtime": "FINN (qonnx QONNX graph)",
+            "finn": summary,
+        },  # fmt: skip
         decoding_in_graph=False,
         requirements=["qonnx (pip install qonnx) to execute it; FINN to build the programmable-logic design"],
     )
