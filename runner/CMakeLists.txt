@@ -89,6 +89,12 @@ add_subdirectory("${NCNN_SOURCE_DIR}" ncnn EXCLUDE_FROM_ALL)
 if(MURSO_ARCH STREQUAL "aarch64")
     target_compile_options(ncnn PRIVATE -ffp-contract=off)
 endif()
+# ncnn's -ffast-math also lets GCC reorder float sums and turn a division into a multiplication by a rounded
+# reciprocal, and it does so differently per ISA: the x86_64 build vectorised the generic global average pool's sum
+# (4 partial sums) while ARM's NEON kernel sums each channel in order, so 113 of 1,280 pooled values differed in the
+# last bit on one of 128 images (seed 11) and moved the heads' int8 input. Scalar code keeps the source's order and
+# exact division on every arch (intrinsic kernels are not affected; runner/patches/0004 makes ARM's pool divide).
+target_compile_options(ncnn PRIVATE -fno-associative-math -fno-reciprocal-math)
 
 # --- the program
 find_path(NLOHMANN_JSON_INCLUDE nlohmann/json.hpp PATHS /usr/include NO_CMAKE_FIND_ROOT_PATH REQUIRED)

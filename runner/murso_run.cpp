@@ -1306,8 +1306,9 @@ static int run(const Args& a) {
                                       : 0.5 * (sorted[sorted.size() / 2 - 1] + sorted[sorted.size() / 2]);
     double mean = 0;
     for (double v : ms) mean += v / ms.size();
-    std::printf("%zu images -> %s; per image (decode + preprocess + inference, %d threads): median %.2f ms, mean %.2f ms\n",
-                files.size(), a.out.c_str(), mdl.net.opt.num_threads, median, mean);
+    const int threads = mdl.net.opt.num_threads;
+    std::printf("%zu images -> %s; per image (decode + preprocess + inference, %d thread%s): median %.2f ms, mean %.2f ms\n",
+                files.size(), a.out.c_str(), threads, threads == 1 ? "" : "s", median, mean);
     return 0;
 }
 
