@@ -410,16 +410,10 @@ def test_trust_checks_the_ed25519_signature(runner_x86, bundle_copy, images, tmp
     _refused(_run(runner_x86, *args, "--trust", str(public_key_path(key))), "signature does not match")
 
 
-def test_armv7_build_under_qemu_matches_x86(runner_x86, fp32_bundle, images, tmp_path):
-    """The Cortex-A9 build (VFPv3 + NEON), run under qemu-arm -cpu cortex-a9, gives the x86 build's poses."""
-    if shutil.which("qemu-arm-static") is None:
-        pytest.skip("qemu-arm-static not installed (apt install qemu-user-static)")
-    arm = built_runner("armv7")
-    attrs = subprocess.run(["readelf", "-A", str(arm)], capture_output=True, text=True).stdout
-    assert "Tag_FP_arch: VFPv3" in attrs and "VFPv4" not in attrs
-    assert "statically linked" in subprocess.run(["file", str(arm)], capture_output=True, text=True).stdout
+def _x86_and_a9_poses(runner_x86: Path, arm: Path, bundle: Path, images: Path, tmp_path: Path) -> dict:
+    """Image name -> [x86_64 pose, armv7 pose under qemu -cpu cortex-a9], both runs on one thread."""
     x86, a9 = tmp_path / "x86.csv", tmp_path / "a9.csv"
-    common = ("--bundle", str(fp32_bundle), "--images", str(images), "--threads", "1")
+    common = ("--bundle", str(bundle), "--images", str(images), "--threads", "1")
     assert _run(runner_x86, *common, "--out", str(x86)).returncode == 0
     r = subprocess.run(
         ["qemu-arm-static", "-cpu", "cortex-a9", str(arm), *common, "--out", str(a9)],
@@ -428,10 +422,22 @@ def test_armv7_build_under_qemu_matches_x86(runner_x86, fp32_bundle, images, tmp
         timeout=600,
     )
     assert r.returncode == 0, r.stderr
-    rows = {}
+    rows: dict[str, list[np.ndarray]] = {}
     for path in (x86, a9):
         for row in csv.reader(path.read_text().splitlines()):
             rows.setdefault(row[0], []).append(np.array([float(v) for v in row[1:]]))
+    return rows
+
+
+def test_armv7_build_under_qemu_matches_x86(runner_x86, fp32_bundle, images, tmp_path):
+    """The Cortex-A9 build (VFPv3 + NEON), run under qemu-arm -cpu cortex-a9, gives the x86 build's poses."""
+    if shutil.which("qemu-arm-static") is None:
+        pytest.skip("qemu-arm-static not installed (apt install qemu-user-static)")
+    arm = built_runner("armv7")
+    attrs = subprocess.run(["readelf", "-A", str(arm)], capture_output=True, text=True).stdout
+    assert "Tag_FP_arch: VFPv3" in attrs and "VFPv4" not in attrs
+    assert "statically linked" in subprocess.run(["file", str(arm)], capture_output=True, text=True).stdout
+    rows = _x86_and_a9_poses(runner_x86, arm, fp32_bundle, images, tmp_path)
     assert len(rows) == 8
     assert max(np.abs(a - b).max() for a, b in rows.values()) < 1e-4
 
@@ -440,6 +446,9 @@ def test_armv7_build_under_qemu_matches_x86(runner_x86, fp32_bundle, images, tmp
 # other int8 poses than the x86_64 build, by up to 3e-2 in a quaternion component (max |dq| over the 96 images of
 # benchmarks/armv7_verify.sh; runner/patches/0001 is the fix), and two on which it agreed.
 INT8_SENSITIVE_IMAGES = (88, 77, 40, 21, 0, 1)
+# A seed-11 image on which the build with patches 0001-0003 still differed (2.0e-4 in a quaternion component, 2.1 mm):
+# the global average pool's last bit (runner/patches/0004 and -fno-associative-math -fno-reciprocal-math are the fix).
+INT8_POOL_SENSITIVE_IMAGES = (110,)
 
 
 @pytest.fixture(scope="session")
@@ -476,35 +485,31 @@ def sensitive_images(tmp_path_factory) -> Path:
         check=True,
         capture_output=True,
     )
+    out11 = tmp_path_factory.mktemp("syn11")
+    subprocess.run(
+        [sys.executable, "-m", "murso_edge.cli.main", "synth", "--out", str(out11), "--n", "111", "--seed", "11"]
+        + ["--size", "192x120", "--ext", "png", "--split", "test"]
+        + ["--scene-from", str(root / "models" / "reference-8bins.pt")],
+        check=True,
+        capture_output=True,
+    )
     keep = out / "keep"
     keep.mkdir()
-    for i in INT8_SENSITIVE_IMAGES:
-        name = f"syn003_{i:07d}.png"
-        shutil.copy(out / "images" / "test" / name, keep / name)
+    for seed, folder, picks in ((3, out, INT8_SENSITIVE_IMAGES), (11, out11, INT8_POOL_SENSITIVE_IMAGES)):
+        for i in picks:
+            name = f"syn{seed:03d}_{i:07d}.png"
+            shutil.copy(folder / "images" / "test" / name, keep / name)
     return keep
 
 
 def test_armv7_int8_under_qemu_matches_x86(runner_x86, int8_armv7_bundle, sensitive_images, tmp_path):
     """Issue 24's criterion on the images where the unpatched build failed it: the Cortex-A9 build's int8 poses are
-    the x86_64 build's within 1e-4 (same bundle; measured: bit-identical CSVs after runner/patches/0001)."""
+    the x86_64 build's within 1e-4 (same bundle; measured: bit-identical CSVs with runner/patches/0001-0004)."""
     if shutil.which("qemu-arm-static") is None:
         pytest.skip("qemu-arm-static not installed (apt install qemu-user-static)")
     arm = built_runner("armv7")
-    x86, a9 = tmp_path / "x86.csv", tmp_path / "a9.csv"
-    common = ("--bundle", str(int8_armv7_bundle), "--images", str(sensitive_images), "--threads", "1")
-    assert _run(runner_x86, *common, "--out", str(x86)).returncode == 0
-    r = subprocess.run(
-        ["qemu-arm-static", "-cpu", "cortex-a9", str(arm), *common, "--out", str(a9)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert r.returncode == 0, r.stderr
-    rows: dict[str, list[np.ndarray]] = {}
-    for path in (x86, a9):
-        for row in csv.reader(path.read_text().splitlines()):
-            rows.setdefault(row[0], []).append(np.array([float(v) for v in row[1:]]))
-    assert len(rows) == len(INT8_SENSITIVE_IMAGES)
+    rows = _x86_and_a9_poses(runner_x86, arm, int8_armv7_bundle, sensitive_images, tmp_path)
+    assert len(rows) == len(INT8_SENSITIVE_IMAGES) + len(INT8_POOL_SENSITIVE_IMAGES)
     diff = {k: float(np.abs(a - b).max()) for k, (a, b) in rows.items()}
     assert max(diff.values()) < 1e-4, diff
     assert np.ptp(np.stack([v[0] for v in rows.values()])[:, :4], axis=0).max() > 0.05  # real, varied poses
