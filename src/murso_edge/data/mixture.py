@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from murso_edge.data.geometry import Camera
-from murso_edge.data.synthetic import SceneSpec, SyntheticDataset, render_sample
+from murso_edge.data.synthetic import SceneSpec, SyntheticDataset
 
 _MIX_STREAM = 13  # RNG stream id of the scene draw, apart from the render's own streams
 
@@ -39,11 +39,5 @@ class MixedSceneDataset(SyntheticDataset):
         u = np.random.default_rng([self.seed, i, _MIX_STREAM]).random()
         return int(min(np.searchsorted(self.cum, u, side="right"), len(self.scenes) - 1))
 
-    def __getitem__(self, index: int):  # -> PoseSample
-        from murso_edge.data.base import PoseSample
-
-        if not 0 <= index < self.n:
-            raise IndexError(index)
-        i = self.offset + index
-        img, q, t = render_sample(self.seed, i, self.camera, self.scenes[self.scene_index(i)])
-        return PoseSample(f"syn{self.seed:03d}_{i:07d}.jpg", img, q, t)
+    def spec_at(self, i: int) -> SceneSpec:
+        return self.scenes[self.scene_index(i)]

@@ -588,5 +588,9 @@ class SyntheticDataset:
         if not 0 <= index < self.n:
             raise IndexError(index)
         i = self.offset + index
-        img, q, t = render_sample(self.seed, i, self.camera, self.spec)
+        img, q, t = render_sample(self.seed, i, self.camera, self.spec_at(i))
         return PoseSample(f"syn{self.seed:03d}_{i:07d}.jpg", img, q, t)
+
+    def spec_at(self, i: int) -> SceneSpec:
+        """The scene image ``i`` of the split renders (one for the whole split; a mixture overrides it)."""
+        return self.spec
