@@ -54,11 +54,17 @@ class FitRun:
 
 @dataclass(frozen=True)
 class Teacher:
-    """Distillation: the teacher (run in eval mode, no gradients), its head, and the loss settings."""
+    """Distillation: the teacher (run in eval mode, no gradients), its head, and the loss settings.
+
+    ``group``: distil only the images whose stream sample carries this group (a fourth item, the scene index of a
+    mixed-scene stream, :class:`murso_edge.data.mixture.MixedSceneDataset`): learning without forgetting, where the
+    model that knew a scene teaches the images of that scene and the others learn from their labels alone. None:
+    every image."""
 
     model: torch.nn.Module
     config: ModelConfig
     settings: DistillSettings
+    group: int | None = None
 
 
 @dataclass
@@ -196,8 +202,8 @@ def fit(
     t0, wall0 = time.time(), state.wall_s
     bar = Progress(run.progress, stop_at, initial=start, disable=rank != 0)
     train_mode(model)
-    for x, q, t in loader:
-        x, q, t = x.to(device, memory_format=run.memory_format), q.to(device), t.to(device)
+    for batch in loader:
+        x, q, t = batch[0].to(device, memory_format=run.memory_format), batch[1].to(device), batch[2].to(device)
         lr = schedule(state.images_seen)
         for g in optimizer.param_groups:
             g["lr"] = lr * g.get("lr_ratio", 1.0)
@@ -209,9 +215,12 @@ def fit(
         loss = run.beta * l_ori + l_pos
         l_dist = torch.zeros(())
         if teacher is not None:
+            weights = _group_weights(teacher, batch)
             with torch.no_grad():
                 t_out = teacher.model(x)
-            l_dist = distill_loss(teacher.settings, (pos_out, ori_out), t_out, head, teacher.config, h_bins)
+            l_dist = distill_loss(
+                teacher.settings, (pos_out, ori_out), t_out, head, teacher.config, h_bins, weights=weights
+            )
             loss = teacher.settings.label_weight * loss + l_dist
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -241,6 +250,15 @@ def fit(
             hooks.checkpoint(state)
     bar.close()
     return state
+
+
+def _group_weights(teacher: Teacher, batch: Sequence[torch.Tensor]) -> torch.Tensor | None:
+    """1 for the images of the teacher's group, 0 for the others; None when the teacher takes every image."""
+    if teacher.group is None:
+        return None
+    if len(batch) < 4:
+        raise ValueError("a teacher with a group needs a stream whose samples carry one (a scene mixture)")
+    return (batch[3] == teacher.group).float().to(batch[0].device)
 
 
 def _row_text(row: dict[str, Any]) -> str:

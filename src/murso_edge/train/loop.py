@@ -21,6 +21,7 @@ from torch.utils.data import Dataset
 
 from murso_edge.data.augment import AugmentSpec, augment
 from murso_edge.data.geometry import Camera
+from murso_edge.data.mixture import MixedSceneDataset
 from murso_edge.data.preprocess import to_input
 from murso_edge.data.synthetic import SyntheticDataset
 from murso_edge.distributed import join_process_group, ranks_weight_sha256
@@ -35,27 +36,43 @@ from murso_edge.model.checkpoint import (
     save_checkpoint,
 )
 from murso_edge.model.ursonet import MobileURSONet, encode_position
-from murso_edge.train.engine import FitHooks, FitRun, FitState, fit, make_optimizer, planned_images
+from murso_edge.train.engine import FitHooks, FitRun, FitState, Teacher, fit, make_optimizer, planned_images
 from murso_edge.train.recipe import TrainRecipe
 
 
 class TrainStream(Dataset):
-    """Index i -> (input tensor, q, t) of the i-th training image, augmented with an RNG seeded by (seed, i)."""
+    """Index i -> (input tensor, q, t) of the i-th training image, augmented with an RNG seeded by (seed, i).
+
+    Over a scene mixture (:class:`MixedSceneDataset`) a sample is (input, q, t, scene index): the index lets a
+    teacher distil only the images of its own scene, and ``scene_augment`` gives a scene its own augmentation
+    (the images a v1-trained teacher scores should look like the images it was trained on).
+    """
 
     def __init__(
-        self, seed: int, length: int, augment_spec: AugmentSpec, pre: Preprocessing, base: Any, base_camera: Camera
+        self,
+        seed: int,
+        length: int,
+        augment_spec: AugmentSpec,
+        pre: Preprocessing,
+        base: Any,
+        base_camera: Camera,
+        scene_augment: dict[int, AugmentSpec] | None = None,
     ) -> None:
         self.seed, self.length, self.spec = seed, length, augment_spec
         self.pre, self.base, self.cam = pre, base, base_camera
+        self.scene_augment = scene_augment or {}
 
     @classmethod
     def from_recipe(cls, recipe: TrainRecipe, pre: Preprocessing, base: Any, base_camera: Camera) -> TrainStream:
-        return cls(recipe.seed, recipe.total_images, recipe.data.augment, pre, base, base_camera)
+        names = list(recipe.data.scene_mix)  # scene k of the mixture is names[k - 1]; 0 is data.scene
+        per_scene = {names.index(n) + 1: a for n, a in recipe.data.scene_augment.items()}
+        return cls(recipe.seed, recipe.total_images, recipe.data.augment, pre, base, base_camera, per_scene)
 
     def __len__(self) -> int:
         return self.length
 
-    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, ...]:
+        scene = self.base.scene_index(i) if isinstance(self.base, MixedSceneDataset) else None
         if isinstance(self.base, SyntheticDataset):
             s = self.base[i]
         else:  # a finite labelled dataset: a fresh seeded permutation each pass
@@ -68,12 +85,13 @@ class TrainStream(Dataset):
             img = _shrink(img, self.pre.input_width, self.pre.input_height)
             cam = cam.resized(self.pre.input_width, self.pre.input_height)
         rng = np.random.default_rng([self.seed, i, 7])
-        img, q, t = augment(img, s.q, s.t, cam, self.spec, rng)
-        return (
+        img, q, t = augment(img, s.q, s.t, cam, self.scene_augment.get(scene, self.spec), rng)  # type: ignore[arg-type]
+        out = (
             torch.from_numpy(to_input(img, self.pre)),
             torch.from_numpy(np.asarray(q, np.float32)),
             torch.from_numpy(np.asarray(t, np.float32)),
         )
+        return out if scene is None else (*out, torch.tensor(scene))
 
 
 def _shrink(image: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -110,7 +128,6 @@ def build_data(recipe: TrainRecipe) -> tuple[Any, Camera, Any]:
         cam = Camera.speed().resized(w, h)
         d = recipe.data
         if d.scene_mix:
-            from murso_edge.data.mixture import MixedSceneDataset
             from murso_edge.data.scenes import load_scene
 
             scenes = [d.scene] + [load_scene(name, "data.scene_mix").scene for name in d.scene_mix]
@@ -229,7 +246,18 @@ def train(
         memory_format=mem,
     )
     stream = TrainStream.from_recipe(recipe, pre, train_base, cam)
-    state = fit(model, stream, opt, lambda seen: lr_at(recipe, seen), run, state=state, stop_at=max_images, hooks=hooks)
+    teacher = _teacher(recipe, device, mem)
+    state = fit(
+        model,
+        stream,
+        opt,
+        lambda seen: lr_at(recipe, seen),
+        run,
+        state=state,
+        stop_at=max_images,
+        hooks=hooks,
+        teacher=teacher,
+    )
     if size > 1:
         meta.training = {**_training_meta(recipe, state), "distributed": ranks_weight_sha256(model)}
         if rank != 0:
@@ -242,6 +270,21 @@ def train(
         save_checkpoint(model.to(memory_format=torch.contiguous_format).cpu(), meta, out / "model.pt")
         return out / "model.pt"
     return last
+
+
+def _teacher(recipe: TrainRecipe, device: str, mem: torch.memory_format) -> Teacher | None:
+    """The recipe's scene teacher (``distill``), read as untrusted input: its bins must be the student's."""
+    d = recipe.distill
+    if d is None:
+        return None
+    from murso_edge.model.checkpoint import load_checkpoint
+
+    model, meta = load_checkpoint(d.from_model, expect_bins=recipe.model.bins)
+    model = model.to(device).to(memory_format=mem).eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    group = list(recipe.data.scene_mix).index(d.scene) + 1  # scene 0 of the mixture is data.scene
+    return Teacher(model, meta.model, d.settings, group=group)
 
 
 def _init_distributed(recipe: TrainRecipe) -> tuple[int, int]:

@@ -83,6 +83,7 @@ def distill_loss(
     student: ModelConfig,
     teacher: ModelConfig,
     h: torch.Tensor | None = None,
+    weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The distillation term of ``settings``, from the (pos, ori) outputs of student and teacher: ``ori_weight *
     T^2 * KL(teacher || student)`` over the student's bins + ``margin_weight *`` :func:`mode_margin_loss` +
@@ -91,8 +92,13 @@ def distill_loss(
 
     One function for every caller (the training engine optimises it, QAT's exponent search scores with it), so
     they cannot drift apart. ``h``: the student's bin quaternions (K, 4) on the outputs' device, needed by the
-    margin term; None: built from ``student``.
+    margin term; None: built from ``student``. ``weights`` (B,): each image's share of the terms, averaged over the
+    whole batch (0 leaves an image out, as a scene-selective teacher does for the images of other scenes); None: 1.
     """
+
+    def reduce(per_image: torch.Tensor) -> torch.Tensor:
+        return (per_image * weights).mean() if weights is not None else per_image.mean()
+
     s_pos, s_ori = student_out
     t_pos, t_ori = teacher_out
     cols = teacher_columns(student, teacher)
@@ -101,20 +107,20 @@ def distill_loss(
     loss = torch.zeros((), device=s_ori.device)
     if settings.ori_weight:
         if student.bins is None:
-            loss = loss + settings.ori_weight * (s_ori - t_ori).abs().mean()
+            loss = loss + settings.ori_weight * reduce((s_ori - t_ori).abs().mean(dim=1))
         else:
             temperature = settings.temperature
             tt = torch.log_softmax(t_ori.float() / temperature, dim=1)
             ss = torch.log_softmax(s_ori.float() / temperature, dim=1)
-            kl = (tt.exp() * (tt - ss)).sum(dim=1).mean()
+            kl = reduce((tt.exp() * (tt - ss)).sum(dim=1))
             loss = loss + settings.ori_weight * temperature**2 * kl
     if settings.margin_weight and student.bins is not None:
         if h is None:
             h = torch.from_numpy(student.orientation_bins().quaternions).float().to(s_ori.device)  # type: ignore[union-attr]
-        loss = loss + settings.margin_weight * mode_margin_loss(s_ori, t_ori, h, settings.margin_keep)
+        loss = loss + settings.margin_weight * mode_margin_loss(s_ori, t_ori, h, settings.margin_keep, weights=weights)
     if settings.pos_weight:
         d = s_pos - t_pos
-        loss = loss + settings.pos_weight * (d.abs().mean() if settings.pos_loss == "l1" else (d * d).mean())
+        loss = loss + settings.pos_weight * reduce((d.abs() if settings.pos_loss == "l1" else d * d).mean(dim=1))
     return loss
 
 
@@ -125,7 +131,7 @@ def _mean_outer(logits: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
 
 
 def mode_margin_loss(s_ori: torch.Tensor, t_ori: torch.Tensor, h: torch.Tensor, keep: float = 0.5,
-                     floor: float = 1e-2) -> torch.Tensor:  # fmt: skip
+                     floor: float = 1e-2, weights: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
     """Keep the teacher's choice between the two leading orientation modes.
 
     The decoded orientation is the dominant eigenvector v1 of ``M = sum_i p_i h_i h_i^T``. On near-symmetric views
@@ -143,4 +149,5 @@ def mode_margin_loss(s_ori: torch.Tensor, t_ori: torch.Tensor, h: torch.Tensor, 
         g_t = (vals[:, -1] - vals[:, -2]).float()
     m_s = _mean_outer(s_ori, h)
     g_s = torch.einsum("bi,bij,bj->b", v1, m_s, v1) - torch.einsum("bi,bij,bj->b", v2, m_s, v2)
-    return (torch.relu(keep * g_t - g_s) / g_t.clamp_min(floor)).mean()
+    per_image = torch.relu(keep * g_t - g_s) / g_t.clamp_min(floor)
+    return (per_image * weights).mean() if weights is not None else per_image.mean()

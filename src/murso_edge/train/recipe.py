@@ -8,6 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from murso_edge.data.augment import AugmentSpec
 from murso_edge.data.synthetic import SPLIT_SEEDS, SceneSpec
+from murso_edge.train.losses import DistillSettings
 
 
 class _Strict(BaseModel):
@@ -29,6 +30,9 @@ class DataSection(_Strict):
     # Other scene presets mixed into the training and validation streams, name -> fraction of images (the rest use
     # ``scene``); e.g. ``{v1: 0.5}`` keeps half the images in the look the warm-start model was trained on.
     scene_mix: dict[str, float] = {}
+    # A mixed scene's own augmentation (name in scene_mix -> settings), e.g. the v1 share without the style
+    # randomisation, so that a v1-trained teacher (``distill``) scores images like the ones it was trained on.
+    scene_augment: dict[str, AugmentSpec] = {}
     train_seed: int = SPLIT_SEEDS["train"]
     val_seed: int = SPLIT_SEEDS["val"]
     val_images: int = Field(500, ge=1)
@@ -55,6 +59,9 @@ class DataSection(_Strict):
             raise ValueError("data.root is required when data.source is 'speed'")
         if self.scene_mix and self.source != "synthetic":
             raise ValueError("data.scene_mix: only a synthetic source mixes scenes")
+        unknown = sorted(set(self.scene_augment) - set(self.scene_mix))
+        if unknown:
+            raise ValueError(f"data.scene_augment: {unknown} not in data.scene_mix {sorted(self.scene_mix)}")
         return self
 
 
@@ -85,6 +92,17 @@ class InitSection(_Strict):
     orientation_head: Literal["copy", "nearest_bins", "new"] = "nearest_bins"
 
 
+class DistillSection(_Strict):
+    """Learning without forgetting: the model that knew scene ``scene`` (one of ``data.scene_mix``) teaches the
+    images of that scene; the other images learn from their labels alone (``settings.label_weight`` weighs the
+    label loss of every image). Its soft orientation distribution carries far more than the label, which is what
+    replay alone lacked (docs/robustness.md, "The v1 regression")."""
+
+    from_model: str
+    scene: str
+    settings: DistillSettings = DistillSettings()
+
+
 class TrainRecipe(_Strict):
     name: str = "float"
     seed: int = 0
@@ -102,3 +120,12 @@ class TrainRecipe(_Strict):
     threads: int | None = None
     device: Literal["auto", "cpu", "cuda"] = "auto"
     channels_last: bool = True
+    distill: DistillSection | None = None
+
+    @model_validator(mode="after")
+    def _distill_scene(self) -> TrainRecipe:
+        if self.distill is not None and self.distill.scene not in self.data.scene_mix:
+            raise ValueError(
+                f"distill.scene: '{self.distill.scene}' is not one of data.scene_mix {sorted(self.data.scene_mix)}"
+            )
+        return self
