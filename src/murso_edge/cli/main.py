@@ -703,7 +703,7 @@ def release(
     if card_md is not None:
         from murso_edge.train.release import card_markdown
 
-        rel = os.path.relpath(curve, card_md.parent) if curve else None
+        rel = os.path.relpath(curve, card_md.parent) if curve and curve.is_file() else None
         with atomic_write(card_md) as f:
             f.write(card_markdown(card, rel))
     _print_eval(card["test"], f"{out.name} on {card['test']['split']}")

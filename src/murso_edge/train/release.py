@@ -21,10 +21,27 @@ from murso_edge.metrics import summary
 from murso_edge.model.checkpoint import load_checkpoint, save_checkpoint
 from murso_edge.model.ursonet import count_parameters
 
+_LOG_KEYS = ("images_seen", "epoch", "lr", "val_esa", "val_e_q_deg", "val_e_q_deg_median", "val_e_t_rel")
+
 
 def training_log(path: Path) -> list[dict[str, Any]]:
+    """The run's validation rows: from a resumable state (``last.pt``), else from the ``log.json`` the trainer writes
+    beside ``model.pt`` (a finished run's weights-only checkpoint has no ``train_state``; releasing it used to give
+    a card without a learning curve). The file is untrusted input: rows without the plotted keys are refused."""
     obj = torch.load(path, map_location="cpu", weights_only=True)
-    return list(obj.get("train_state", {}).get("log", [])) if isinstance(obj, dict) else []
+    log = list(obj.get("train_state", {}).get("log", [])) if isinstance(obj, dict) else []
+    side = Path(path).parent / "log.json"
+    if log or not side.is_file():
+        return log
+    try:
+        rows = json.loads(side.read_text())
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{side}: not a readable training log ({type(exc).__name__})") from None
+    if not isinstance(rows, list) or not all(
+        isinstance(r, dict) and all(isinstance(r.get(k), int | float) for k in _LOG_KEYS) for r in rows
+    ):
+        raise UserError(f"{side}: field 'log': each row needs the numbers {', '.join(_LOG_KEYS)}")
+    return rows
 
 
 def plot_curve(log: list[dict[str, Any]], out: Path, title: str) -> None:
@@ -130,6 +147,11 @@ def release(
             "device": meta.training.get("device"),
             "threads": meta.training.get("threads"),
             "complete": meta.training.get("images_seen") == rec.get("total_images"),
+            # how the run started and what taught it besides the labels (warm start, scene mixture, distillation)
+            "init": rec.get("init"),
+            "scene_mix": rec.get("data", {}).get("scene_mix") or {},
+            "scene_augment": sorted(rec.get("data", {}).get("scene_augment") or {}),
+            "distill": rec.get("distill"),
         },
         "test": {"split": f"synthetic:test (seed {SPLIT_SEEDS['test']})", **summary(res)},
         "learning_curve": log,
@@ -170,6 +192,28 @@ def scene_lines(card: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _num(value: Any, spec: str) -> str:
+    """A card number in ``spec``, or "unknown" where the checkpoint's training metadata did not record it."""
+    return format(value, spec) if isinstance(value, int | float) else "unknown"
+
+
+def _method_lines(tr: dict[str, Any]) -> list[str]:
+    """Warm start, scene mixture and distillation of the run, one line each where the recipe had them."""
+    lines = []
+    if tr.get("init"):
+        lines.append(
+            f"- Warm start: `{tr['init']['from_model']}` (orientation head: {tr['init']['orientation_head']})."
+        )
+    if tr.get("scene_mix"):
+        mix = ", ".join(f"{name} {100 * w:.0f} %" for name, w in tr["scene_mix"].items())
+        own = f"; own augmentation for {', '.join(tr['scene_augment'])}" if tr.get("scene_augment") else ""
+        lines.append(f"- Scene mixture: {mix} of the images, the rest the scene above{own}.")
+    if tr.get("distill"):
+        d = tr["distill"]
+        lines.append(f"- Distillation (learning without forgetting): the {d['scene']} images from `{d['from_model']}`.")
+    return lines
+
+
 def card_markdown(card: dict[str, Any], curve_png: str | None = None) -> str:
     """The model card as Markdown, every figure taken from the measured card."""
     tr, te = card["training"], card["test"]
@@ -189,8 +233,9 @@ def card_markdown(card: dict[str, Any], curve_png: str | None = None) -> str:
         f"- Optimiser: {tr['optimizer'].get('name')} lr {tr['optimizer'].get('lr')}, {tr['optimizer'].get('schedule')} "
         f"schedule, warm-up {tr['optimizer'].get('warmup_images')} images, weight decay "
         f"{tr['optimizer'].get('weight_decay')}; batch {tr['batch_size']}.",
-        f"- Images seen: {tr['images_seen']:,} of {tr['planned_images']:,} planned "
-        f"({tr['epochs_of_10200']:.1f} SPEED-sized epochs of 10,200); wall time {tr['wall_time_h']} h on "
+        *_method_lines(tr),
+        f"- Images seen: {_num(tr['images_seen'], ',')} of {_num(tr['planned_images'], ',')} planned "
+        f"({_num(tr['epochs_of_10200'], '.1f')} SPEED-sized epochs of 10,200); wall time {tr['wall_time_h']} h on "
         f"{tr['device']} ({tr['threads']} threads). Training {'complete' if tr['complete'] else 'NOT complete'}.",
         "",
         f"## Held-out test ({te['split']}, {te['n_images']} images)",
