@@ -1,8 +1,8 @@
 # Issue 26, the ESA-first point: no bytes budget; lower per-layer weight bits greedily (cheapest predicted ESA per
 # byte saved) while the predicted (pre-QAT) change stays within 3 %, then QAT. Zero points 0 (FINN).
 #   murso-edge quantize --recipe recipes/mixed-esa3.yaml
-# NOT MEASURED YET: started once and stopped at 48 of 800 QAT images for CPU (docs/mixed-precision.md); its plan
-# (from out/sensitivity-8bins, 64 val images): 29 layers below 8 bits, ~1,632,192 B packed, +2.8 % predicted pre-QAT.
+# Measured (docs/mixed-precision.md, 2,000 test images, the stage's own sensitivity: --set
+# stages.0.sensitivity_file=null): 29 layers below 8 bits, 1,632,192 B packed, ESA +4.97 % +/- 1.24 after QAT.
 format_version: 2
 name: mixed-esa3
 seed: 0
