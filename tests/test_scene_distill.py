@@ -38,8 +38,6 @@ def test_weights_select_images_the_hand_way():
     s_pos, t_pos = torch.randn(3, 3), torch.randn(3, 3)
     s_ori, t_ori = torch.randn(3, 5), torch.randn(3, 5)
     cfg = MobileURSONet(bins=None).config  # regression head: L1 on the 4 outputs, no bin grid needed
-    pt, ps = torch.softmax(t_ori, 1), torch.softmax(s_ori, 1)
-    kl = (pt * (pt.log() - ps.log())).sum(1)
     l1 = (s_pos - t_pos).abs().mean(1)
     settings = DistillSettings(ori_weight=0.0)  # position term only for the regression config
     w = torch.tensor([1.0, 0.0, 1.0])
