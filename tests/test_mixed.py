@@ -242,6 +242,17 @@ def test_block_cached_sensitivity_equals_full_forwards():
         assert row["all"]["esa_rel"] != 0.0
 
 
+def test_validation_verdict_says_when_the_images_cannot_carry_it():
+    """A 3 % limit checked on 64 images (SE ~2.5 %, the mixed-esa3 run) is no verdict; on 2000 it is."""
+    from murso_edge.mixed.stage import verdict
+
+    assert verdict({"esa_rel": 0.0086, "esa_rel_se": 0.0252}, 0.03) == (True, False)
+    assert verdict({"esa_rel": 0.0086, "esa_rel_se": 0.005}, 0.03) == (True, True)
+    assert verdict({"esa_rel": 0.05, "esa_rel_se": 0.005}, 0.03) == (False, True)
+    assert verdict({"esa_rel": 0.04, "esa_rel_se": 0.01}, 0.03) == (False, False)
+    assert verdict(None, 0.03) == (True, True)
+
+
 def test_weight_fake_quant_grid():
     from murso_edge.sensitivity import quantize_weight
 
@@ -272,6 +283,7 @@ def _mixed_recipe(d: Path, model: Path, stage: dict) -> Path:
         ({"param_bytes": 100000, "keep_8bit": ["head.*"]}, "stages.0.mixed_precision.keep_8bit"),
         ({"param_bytes": "zu3eg.sram"}, "stages.0.mixed_precision.param_bytes"),
         ({"param_bytes": 0}, "stages.0.mixed_precision.param_bytes"),
+        ({"max_esa_rel": 0.03, "validation": {"n": 4}}, "stages.0.mixed_precision.validation.n"),
     ],
 )
 def test_bad_mixed_settings_are_one_line_exit_2(tmp_path, tiny_checkpoint, stage, field):
@@ -310,7 +322,7 @@ def test_mixed_precision_stage_end_to_end(tmp_path, tiny_checkpoint):
 
     stage = {"param_bytes": 1_500_000, "max_esa_rel": 0.5, "images": 32, "batch_size": 16,
              "scheme": {"weights": "per_channel", "activations": "int8"}, "calibration_images": 8,
-             "sensitivity": {"n": 8, "batch_size": 8}}  # fmt: skip
+             "sensitivity": {"n": 8, "batch_size": 8}, "validation": {"n": 12}}  # fmt: skip
     rec = _mixed_recipe(tmp_path, tiny_checkpoint, stage)
     r = CliRunner().invoke(app, ["quantize", "--recipe", str(rec)])
     assert r.exit_code == 0, r.output
@@ -321,7 +333,9 @@ def test_mixed_precision_stage_end_to_end(tmp_path, tiny_checkpoint):
     art = tmp_path / "out" / cand["file"]
     assert cand["param_bytes_packed"] == analyse(art).param_bytes_packed <= 1_500_000 < cand["param_bytes"]
     ctl = rep["stages"][0]["details"]["mixed"]["accuracy_control"]
-    assert isinstance(ctl["met"], bool) and ctl["rounds"][0]["val"]["n"] == 8
+    # the limit is checked on its own validation images (12), not on the 8 the sensitivity scored
+    assert isinstance(ctl["met"], bool) and ctl["rounds"][0]["val"]["n"] == 12 and ctl["validation"]["n"] == 12
+    assert isinstance(ctl["conclusive"], bool)
     r = CliRunner().invoke(
         app,
         [

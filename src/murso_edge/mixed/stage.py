@@ -9,11 +9,15 @@ measured sensitivity under a packed-bytes budget and/or an ESA limit, then recov
    packed parameter bytes fit ``param_bytes``; without a budget, while the predicted change stays <= max_esa_rel.
 3. QAT with the chosen bits (``qat.stage.train_qat`` with ``scheme.weight_bits`` / ``input_bits`` set), export
    (``qat.qcdq.export_qcdq``).
-4. Accuracy control (``accuracy_control``, with ``max_esa_rel``): the fake-quantized model's ESA change on the
-   sensitivity images (validation, never the test images) is measured; while it exceeds ``max_esa_rel``, the
+4. Accuracy control (``accuracy_control``, with ``max_esa_rel``): the fake-quantized model's ESA change on
+   ``validation.n`` validation images (never the test images; 500 by default, not the sensitivity's few: the
+   paired standard error of 64 images is ~2.5 %, as large as a 3 % limit) is measured; while it exceeds
+   ``max_esa_rel``, the
    lowered layers with the highest measured sensitivity are raised one step and QAT runs again, at most
    ``rounds`` times. When the limit still does not hold, the stage says so in one line and the report's
-   ``details.accuracy_control.met`` is false.
+   ``details.accuracy_control.met`` is false. A verdict closer to the limit than two standard errors is
+   recorded as ``conclusive: false`` and said in one line, so a "met" that the images cannot carry is not read
+   as one.
 """
 
 from __future__ import annotations
@@ -45,6 +49,16 @@ class AccuracyControl(BaseModel):
     raise_per_round: int = Field(2, ge=1)
 
 
+class ValidationCheck(BaseModel):
+    """The images ``max_esa_rel`` is checked on after QAT: validation split, sized to the limit's precision."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    split: Literal["val"] = "val"
+    seed: int | None = 1
+    n: int = Field(500, ge=8)
+
+
 class MixedPrecisionSettings(QatSettings):
     """A ``qat`` stage whose per-layer bits are searched: ``param_bytes`` (a number, or a memory of the target
     profile named ``target.memory``, e.g. ``zu3eg.bram``) and/or ``max_esa_rel``."""
@@ -62,6 +76,7 @@ class MixedPrecisionSettings(QatSettings):
     sensitivity: SensitivitySettings = SensitivitySettings()
     sensitivity_file: str | None = None
     accuracy_control: AccuracyControl | None = None
+    validation: ValidationCheck = ValidationCheck()
 
     @field_validator("weight_choices", "input_choices")
     @classmethod
@@ -124,15 +139,20 @@ def _shapes(model: torch.nn.Module, keep_float: list[str]) -> dict[str, tuple[in
     return out
 
 
-def _sensitivity(cfg: MixedPrecisionSettings, model, ctx: StageContext):
-    """The sensitivity result (measured here, or read from ``sensitivity_file``) and the images it scored."""
+def _images(ctx: StageContext, split: str, n: int, seed: int | None):
     from murso_edge.data.sources import open_dataset
-    from murso_edge.sensitivity import load_images, measure
+    from murso_edge.sensitivity import load_images
 
-    data = open_dataset("synthetic", cfg.sensitivity.split, ctx.meta, cfg.sensitivity.n, cfg.sensitivity.seed)
-    images = load_images(data, ctx.pre, cfg.sensitivity.n)
+    return load_images(open_dataset("synthetic", split, ctx.meta, n, seed), ctx.pre, n)
+
+
+def _sensitivity(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> dict[str, Any]:
+    """The sensitivity result, measured here on validation images or read from ``sensitivity_file``."""
+    from murso_edge.sensitivity import measure
+
     if cfg.sensitivity_file is None:
-        return measure(model, images, cfg.sensitivity), images
+        return measure(model, _images(ctx, cfg.sensitivity.split, cfg.sensitivity.n, cfg.sensitivity.seed),
+                       cfg.sensitivity)  # fmt: skip
     path = Path(cfg.sensitivity_file)
     try:
         result = json.loads(path.read_text())
@@ -143,7 +163,7 @@ def _sensitivity(cfg: MixedPrecisionSettings, model, ctx: StageContext):
     missing = sorted(set(_shapes(model, [])) - layers)
     if missing:
         raise UserError(f"{path}: field 'sensitivity_file': no rows for layer {missing[0]!r} of this model")
-    return result, images
+    return result
 
 
 def _val_change(fq, model, images, batch_size: int) -> dict[str, float]:
@@ -164,6 +184,15 @@ def _val_change(fq, model, images, batch_size: int) -> dict[str, float]:
     return paired(scores(deployable_float(model)), scores(fq))
 
 
+def verdict(change: dict[str, float] | None, limit: float | None) -> tuple[bool, bool]:
+    """(met, conclusive) of a paired validation change against ``max_esa_rel``: met when the estimate is at most
+    the limit; conclusive when it lies two standard errors or more from it (no check at all: both true)."""
+    if change is None or limit is None:
+        return True, True
+    met = change["esa_rel"] <= limit
+    return met, bool(abs(change["esa_rel"] - limit) >= 2 * change["esa_rel_se"])
+
+
 def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOutcome:
     from murso_edge.mixed.select import greedy, minimum_bytes, sensitivity_table
     from murso_edge.qat.qcdq import export_qcdq
@@ -178,12 +207,13 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
             f"mixed_precision: field 'param_bytes': {budget:,} B is below what this model needs with every layer at "
             f"{min(cfg.weight_choices)} bits and keep_8bit/keep_float layers at 8/32 ({floor:,} B)"
         )
-    result, images = _sensitivity(cfg, model, ctx)
+    result = _sensitivity(cfg, model, ctx)
     table = sensitivity_table(result)
     plan = greedy(shapes, table, cfg.weight_choices, budget, cfg.max_esa_rel, cfg.keep_8bit, cfg.input_4bit_max)
     say(f"mixed_precision: {len(plan.weight_bits)} layers below 8 bits, ~{plan.param_bytes:,} B packed, "
         f"predicted (before QAT) {100 * plan.predicted_esa_rel:+.1f} % ESA")  # fmt: skip
     rounds: list[dict[str, Any]] = []
+    images = None  # the validation images of the max_esa_rel check, rendered once
     control = cfg.accuracy_control
     weight_bits = dict(plan.weight_bits)
     while True:
@@ -195,9 +225,13 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
         fq, details = train_qat(qcfg, model, ctx)
         if not ctx.writes:
             return StageOutcome(model=model, details=details, changed=False)
-        change = _val_change(fq, model, images, cfg.sensitivity.batch_size) if cfg.max_esa_rel else None
+        change = None
+        if cfg.max_esa_rel is not None:
+            if images is None:
+                images = _images(ctx, cfg.validation.split, cfg.validation.n, cfg.validation.seed)
+            change = _val_change(fq, model, images, cfg.sensitivity.batch_size)
         rounds.append({"weight_bits": dict(weight_bits), "val": change, "images": details["images"]})
-        met = change is None or change["esa_rel"] <= cfg.max_esa_rel
+        met, conclusive = verdict(change, cfg.max_esa_rel)
         if met or control is None or len(rounds) > control.rounds:
             break
         lowered = sorted(weight_bits, key=lambda k: -table.get((k, "weights", weight_bits[k]), 0.0))
@@ -212,6 +246,12 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
             f"mixed_precision: max_esa_rel {cfg.max_esa_rel} NOT met (validation change "
             f"{100 * change['esa_rel']:+.2f} % +- {100 * change['esa_rel_se']:.2f} after {len(rounds)} QAT runs)"
         )
+    if not conclusive:
+        say(
+            f"mixed_precision: the validation change {100 * change['esa_rel']:+.2f} % +- "
+            f"{100 * change['esa_rel_se']:.2f} is within two standard errors of max_esa_rel "
+            f"{100 * cfg.max_esa_rel:.2f} % on {change['n']} images: the verdict is not conclusive (raise validation.n)"
+        )
     torch_metrics = ctx.evaluate_torch(fq, f"{name} (torch fake-quant)")
     path = ctx.stage_dir / artifact_filename(name)
 
@@ -223,7 +263,8 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
         "plan": plan.record(),
         "sensitivity": {"n_images": result["n_images"], "file": cfg.sensitivity_file,
                         "reliability": result.get("reliability")},
-        "accuracy_control": {"max_esa_rel": cfg.max_esa_rel, "met": met, "rounds": rounds},
+        "accuracy_control": {"max_esa_rel": cfg.max_esa_rel, "met": met, "conclusive": conclusive,
+                             "validation": cfg.validation.model_dump(), "rounds": rounds},
     }  # fmt: skip
     scheme_rec = {"engine": "torchao PT2E QAT, QCDQ export (Clip-narrowed int8 containers)", **scheme.describe()}
     cand = Candidate(name, precision, path, scheme=scheme_rec, torch_metrics=torch_metrics)
