@@ -98,7 +98,7 @@ def test_a_teacher_of_one_scene_leaves_the_other_scenes_images_alone():
 @pytest.mark.parametrize(
     "top, words",
     [
-        ({"distill": {"from_model": "m.pt", "scene": "shift-dark"}}, "distill.scene"),
+        ({"distill": {"from_model": "m.pt", "scene": "shift-dark"}}, "field 'distill.scene'"),
         ({"data": {"scene_augment": {"shift-dark": {}}}}, "scene_augment"),
         ({"distill": {"from_model": "m.pt", "scene": "v1", "settings": {"temperature": 0}}}, "temperature"),
     ],
@@ -126,4 +126,24 @@ def test_a_missing_teacher_is_one_line_exit_2_and_nothing_trained(tmp_path):
     assert r.exit_code == 2, r.output
     lines = r.output.strip().splitlines()
     assert len(lines) == 1 and "teacher.pt" in lines[0] and "Traceback" not in r.output
+    assert "field 'distill.from_model'" in lines[0]
     assert not (tmp_path / "o" / "model.pt").exists() and not (tmp_path / "o" / "last.pt").exists()
+
+
+def test_a_missing_warm_start_names_the_recipe_field(tmp_path):
+    from typer.testing import CliRunner
+
+    from murso_edge.cli.main import app
+
+    recipe = tmp_path / "r.yaml"
+    body = {
+        "out_dir": str(tmp_path / "o"), "total_images": 16, "batch_size": 8,
+        "model": {"bins": 2, "width_mult": 0.25}, "data": {"input_size": [64, 40], "val_images": 2},
+        "init": {"from_model": str(tmp_path / "start.pt"), "orientation_head": "copy"},
+    }  # fmt: skip
+    recipe.write_text(yaml.safe_dump(body))
+    r = CliRunner().invoke(app, ["train", "--recipe", str(recipe)])
+    lines = r.output.strip().splitlines()
+    assert r.exit_code == 2 and len(lines) == 1, r.output
+    assert "field 'init.from_model'" in lines[0] and "start.pt" in lines[0]
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())

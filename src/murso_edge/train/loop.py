@@ -150,7 +150,10 @@ def _make_model(recipe: TrainRecipe) -> MobileURSONet:
     if recipe.init is not None:
         from murso_edge.train.warm_start import warm_start
 
-        return warm_start(recipe.init.from_model, recipe.init.orientation_head, m)
+        try:
+            return warm_start(recipe.init.from_model, recipe.init.orientation_head, m)
+        except UserError as exc:
+            raise UserError(f"recipe field 'init.from_model': {exc}") from None
     model = MobileURSONet(m.bins, m.width_mult, m.dropout, m.position_encoding)
     # Start the position head at the typical distance, so early steps learn direction, not scale.
     with torch.no_grad():
@@ -279,7 +282,10 @@ def _teacher(recipe: TrainRecipe, device: str, mem: torch.memory_format) -> Teac
         return None
     from murso_edge.model.checkpoint import load_checkpoint
 
-    model, meta = load_checkpoint(d.from_model, expect_bins=recipe.model.bins)
+    try:
+        model, meta = load_checkpoint(d.from_model, expect_bins=recipe.model.bins)
+    except UserError as exc:
+        raise UserError(f"recipe field 'distill.from_model': {exc}") from None
     model = model.to(device).to(memory_format=mem).eval()
     for p in model.parameters():
         p.requires_grad_(False)
