@@ -126,6 +126,7 @@ class TrainRecipe(_Strict):
     def _distill_scene(self) -> TrainRecipe:
         if self.distill is not None and self.distill.scene not in self.data.scene_mix:
             raise ValueError(
-                f"field 'distill.scene': '{self.distill.scene}' is not one of data.scene_mix {sorted(self.data.scene_mix)}"
+                f"field 'distill.scene': '{self.distill.scene}' is not one of data.scene_mix "
+                f"{sorted(self.data.scene_mix)}"
             )
         return self
