@@ -1,6 +1,6 @@
-"""recipes/robustness/*.yaml are copies of shipped recipes pointed at the broad models (recipes have no include):
-each must stay the shipped recipe with only model.path, name and output changed, so a row of docs/robustness.md's
-broad-model table is the shipped recipe's figure on the new model, and the copy cannot drift from it."""
+"""recipes/robustness/*.yaml are copies of shipped recipes pointed at the broad and robust models (recipes have no
+include): each must stay the shipped recipe with only model.path, name and output changed, so a row of
+docs/robustness.md's compression tables is the shipped recipe's figure on the new model, and the copy cannot drift."""
 
 from __future__ import annotations
 
@@ -17,6 +17,13 @@ COPIES = {
     "qat-int8-pow2-broad-8bins.yaml": ("qat-int8-pow2.yaml", "models/broad-8bins.pt"),
     "prune-broad-16bins.yaml": ("prune-16bins.yaml", "models/broad-16bins.pt"),
     "int8-broad-16bins-pruned.yaml": ("int8-16bins-pruned.yaml", "out/robustness/prune-broad-16bins/model.pt"),
+    # the same recipes on the released learning-without-forgetting models
+    "int8-robust-8bins.yaml": ("int8.yaml", "models/robust-8bins.pt"),
+    "qat-int8-robust-8bins.yaml": ("qat-int8.yaml", "models/robust-8bins.pt"),
+    "qat-int8-per-tensor-robust-8bins.yaml": ("qat-int8-per-tensor.yaml", "models/robust-8bins.pt"),
+    "qat-int8-pow2-robust-8bins.yaml": ("qat-int8-pow2.yaml", "models/robust-8bins.pt"),
+    "prune-robust-16bins.yaml": ("prune-16bins.yaml", "models/robust-16bins.pt"),
+    "int8-robust-16bins-pruned.yaml": ("int8-16bins-pruned.yaml", "out/robustness/prune-robust-16bins/model.pt"),
 }
 
 
@@ -36,9 +43,10 @@ def test_copy_differs_from_the_shipped_recipe_in_model_name_and_output_only(name
     assert rest == {k: v for k, v in shipped.items() if k not in ("model", "name", "output")}
 
 
-def test_pruned_int8_copy_reads_what_the_prune_copy_saves():
-    prune = yaml.safe_load((ROOT / "recipes" / "robustness" / "prune-broad-16bins.yaml").read_text())
-    int8 = yaml.safe_load((ROOT / "recipes" / "robustness" / "int8-broad-16bins-pruned.yaml").read_text())
+@pytest.mark.parametrize("model", ["broad", "robust"])
+def test_pruned_int8_copy_reads_what_the_prune_copy_saves(model):
+    prune = yaml.safe_load((ROOT / "recipes" / "robustness" / f"prune-{model}-16bins.yaml").read_text())
+    int8 = yaml.safe_load((ROOT / "recipes" / "robustness" / f"int8-{model}-16bins-pruned.yaml").read_text())
     assert prune["save_model"] is True
     assert int8["model"]["path"] == f"{prune['output']}/model.pt"
     assert int8["model"]["bins"] == prune["model"]["bins"] == 16
