@@ -34,22 +34,46 @@ WEIGHT_BITS = {"features.1.*": 2, "features.5.*": 3, "ori.*": 4}
 INPUT_BITS = {"features.5.conv.0.0": 4, "pos.0": 4}
 
 
-def _scheme(activations: str) -> QatScheme:
-    return QatScheme(weights="per_channel", activations=activations, weight_bits=WEIGHT_BITS, input_bits=INPUT_BITS)
+def _scheme(activations: str, learn: str = "off") -> QatScheme:
+    return QatScheme(weights="per_channel", activations=activations, weight_bits=WEIGHT_BITS, input_bits=INPUT_BITS,
+                     learn_scales=learn)  # fmt: skip
 
 
-@pytest.fixture(scope="module", params=["int8", "uint8"])
+def _move_learned_scales(prepared) -> int:
+    """A few Adam steps on the learned log2 scales alone (an output-matching loss), so the artifact must carry
+    scales that no observer computed; returns how many per-channel weight quantizers moved."""
+    from murso_edge.qat.learned import SCALE_PARAM, LearnedScaleFakeQuantize
+
+    params = [p for n, p in prepared.named_parameters() if n.endswith(SCALE_PARAM)]
+    opt = torch.optim.Adam(params, lr=0.05)
+    x = torch.from_numpy(_batches(1, seed=9, bs=4)[0])
+    target = torch.randn(4, 8, generator=torch.Generator().manual_seed(0))
+    for _ in range(5):
+        pos, ori = prepared(x)
+        loss = (ori[:, :8] - target).pow(2).mean() + pos.pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    fqs = [m for m in prepared.modules() if isinstance(m, LearnedScaleFakeQuantize) and m.is_per_channel]
+    return sum(bool((m.scale != m.start_scale).any()) for m in fqs)
+
+
+@pytest.fixture(scope="module", params=["int8", "uint8", "int8-learned"])
 def mixed_artifact(request, tmp_path_factory):
-    """The tiny model with 2-, 3- and 4-bit weights and two 4-bit inputs: prepared, calibrated, frozen, exported."""
+    """The tiny model with 2-, 3- and 4-bit weights and two 4-bit inputs: prepared, calibrated, frozen, exported;
+    ``int8-learned``: every scale learned (per-channel weights too) and moved by a few steps before the freeze."""
     torch.manual_seed(0)
-    scheme = _scheme(request.param)
+    activations, _, learned = request.param.partition("-")
+    scheme = _scheme(activations, "all" if learned else "off")
     prepared, quantizer = prepare_qat_model(_tiny_model(), scheme, (H, W))
     calibrate(prepared, _batches(2))
+    if learned:
+        assert _move_learned_scales(prepared) > 0
     freeze_observers(prepared)
     path = tmp_path_factory.mktemp(request.param) / "model_mixed.onnx"
     proto = export_qcdq(prepared, scheme, quantizer.quantized, _meta(), path)
     return {"scheme": scheme, "prepared": prepared, "quantizer": quantizer, "path": path, "proto": proto,
-            "activations": request.param}  # fmt: skip
+            "activations": activations}  # fmt: skip
 
 
 def _clip_ranges(proto: onnx.ModelProto) -> dict[str, tuple[int, int]]:

@@ -115,8 +115,8 @@ def test_learn_all_scales_learns_per_tensor_weight_scales_too():
     from murso_edge.qat.observers import WeightObserver
     from murso_edge.qat.prepare import calibrate, prepare_qat_model
 
-    with pytest.raises(ValidationError, match="needs per_tensor weights"):
-        QatScheme(learn_scales="all")
+    with pytest.raises(ValidationError, match="pow2 scales need per_tensor weights"):
+        QatScheme(learn_scales="all", pow2=True)
     torch.manual_seed(0)
     scheme = QatScheme(weights="per_tensor", activations="int8", pow2=True, pow2_rounding="mse", learn_scales="all")
     prepared, _ = prepare_qat_model(MobileURSONet(bins=4, position_encoding="uv_logz").eval(), scheme, (40, 64))
@@ -129,6 +129,42 @@ def test_learn_all_scales_learns_per_tensor_weight_scales_too():
         assert m.scale.item() == m.activation_post_process.calculate_qparams()[0].item()
     rec = learned_record(prepared)
     assert rec["weight_quantizers"] == 54 and rec["changed"] == 0
+
+
+def test_per_channel_weight_scales_learn_one_log2_each_by_hand():
+    """3-bit per-channel weights (codes -3..3): one log2 scale per output channel, calibrated to max-abs / 3, and
+    LSQ's gradient per channel; what convert_pt2e reads is the vector of scales."""
+    from murso_edge.qat.quantizer import weight_spec
+
+    scheme = QatScheme(weights="per_channel", activations="int8", learn_scales="all")
+    fq = weight_spec(scheme, (-3, 3)).observer_or_fake_quant_ctr()
+    assert isinstance(fq, LearnedScaleFakeQuantize) and fq.is_per_channel
+    w = torch.tensor([[3.0, 1.2, -0.4], [0.6, -0.2, 0.14]])
+    fq.disable_fake_quant()
+    fq(w)
+    fq.enable_fake_quant()
+    start_learning(fq)
+    np.testing.assert_allclose(fq.scale.numpy(), [1.0, 0.2], rtol=1e-6)
+    assert fq.log2_scale.shape == (2,)
+    np.testing.assert_allclose(fq.log2_scale.detach().numpy(), [0.0, math.log2(0.2)], rtol=1e-6)
+    y = fq(w)
+    # channel 0, s = 1: codes 3, 1 (1.2), 0 (-0.4); channel 1, s = 0.2: 3, -1, 1 (0.14 / 0.2 = 0.7)
+    np.testing.assert_allclose(y.detach().numpy(), [[3.0, 1.0, 0.0], [0.6, -0.2, 0.2]], rtol=1e-6)
+    y.sum().backward()
+    # d y / d s = round(x/s) - x/s per element, d s / d log2 s = s ln 2, summed over each channel's elements
+    want = [(0 + (1 - 1.2) + (0 + 0.4)) * 1.0 * math.log(2), (0 + 0 + (1 - 0.7)) * 0.2 * math.log(2)]
+    np.testing.assert_allclose(fq.log2_scale.grad.numpy(), want, rtol=1e-4, atol=1e-7)
+    with torch.no_grad():
+        fq.log2_scale.add_(torch.tensor([0.0, -0.5]))  # channel 1's scale moves alone
+    fq(w)
+    np.testing.assert_allclose(fq.calculate_qparams()[0].numpy(), [1.0, 0.2 * 2**-0.5], rtol=1e-6)
+    assert fq.calculate_qparams()[1].tolist() == [0, 0]  # symmetric: zero points stay 0 (FINN's constraint)
+    rec = learned_record(fq)
+    assert rec["quantizers"] == 1 and rec["changed"] == 1 and rec["log2_change"] == [-0.5]
+    fq.disable_observer()  # frozen: the grid stays, the parameter gets a zero gradient of its own shape
+    fq.log2_scale.grad = None
+    fq(w).sum().backward()
+    assert fq.log2_scale.grad.tolist() == [0.0, 0.0]
 
 
 def test_exponent_search_walks_to_the_brute_force_exponent_of_the_loss():

@@ -38,16 +38,16 @@ SCALE_PARAM = "log2_scale"  # parameter name suffix the optimiser puts in its ow
 
 
 class LearnedScaleFakeQuantize(FakeQuantize):
-    """Per-tensor fake quantization whose scale is learned in log2 (optionally rounded to a power of two).
+    """Fake quantization whose scale is learned in log2 (optionally rounded to a power of two).
 
-    Used for activations (``learn_scales: activations``) and, with ``all``, for per-tensor weights: a weight
-    quantizer starts from its observer's scale of the weights seen in calibration (``mse`` exponent for pow2)
-    and from then on keeps its learned scale while the weights move."""
+    Used for activations (``learn_scales: activations``) and, with ``all``, for the weights: a weight quantizer
+    starts from its observer's scale of the weights seen in calibration (``mse`` exponent for pow2) and from then
+    on keeps its learned scale while the weights move. Per-channel weights learn one log2 scale per output channel
+    (LSQ's own setting for 2-4 bit weights, where a max-abs scale wastes most of a handful of codes on one outlier);
+    the parameter takes its per-channel shape when learning starts, before any optimiser sees it."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        if self.is_per_channel:
-            raise ValueError("learned scales are per-tensor: one log2 scale per quantized tensor")
         self.log2_scale = nn.Parameter(torch.zeros(()))
         self.register_buffer("learning", torch.tensor([0], dtype=torch.uint8))
         self.register_buffer("start_scale", torch.ones(1))  # the calibrated scale learning started from
@@ -60,12 +60,23 @@ class LearnedScaleFakeQuantize(FakeQuantize):
     def start_learning(self) -> None:
         """Take the observer's calibrated scale and zero point as the starting point and learn from here on."""
         s, zp = self.activation_post_process.calculate_qparams()
-        s = s.reshape(-1)[:1].to(self.scale.dtype)
+        keep = slice(None) if self.is_per_channel else slice(0, 1)
+        s = s.reshape(-1)[keep].to(self.scale.dtype)
+        zp = zp.reshape(-1)[keep]
         self.scale.resize_(s.shape).copy_(s)
-        self.zero_point.resize_(zp.reshape(-1)[:1].shape).copy_(zp.reshape(-1)[:1])
-        self.start_scale.copy_(s)
-        self.log2_scale.copy_(torch.log2(s.double()).reshape(()).to(self.log2_scale.dtype))
+        self.zero_point.resize_(zp.shape).copy_(zp)
+        self.start_scale.resize_(s.shape).copy_(s)
+        log2 = torch.log2(s.double()).to(self.log2_scale.dtype)
+        self.log2_scale.data = log2 if self.is_per_channel else log2.reshape(())
         self.learning[0] = 1
+
+    def _along(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``t`` shaped to broadcast against ``x``: a scalar per tensor, a vector along ``ch_axis`` per channel."""
+        if not self.is_per_channel:
+            return t.reshape(())
+        shape = [1] * x.dim()
+        shape[self.ch_axis] = -1
+        return t.reshape(shape)
 
     def learned_scale(self) -> torch.Tensor:
         """The scale the parameter stands for: 2^log2_scale, its exponent rounded (straight through) for pow2."""
@@ -82,10 +93,11 @@ class LearnedScaleFakeQuantize(FakeQuantize):
             with torch.no_grad():
                 self.scale.copy_(s.detach().reshape(self.scale.shape))
         else:  # frozen: the fixed grid, and a zero gradient for the parameter (DDP expects one for each)
-            s = self.scale.reshape(()) + 0.0 * self.log2_scale
+            s = self.scale.reshape(self.log2_scale.shape) + 0.0 * self.log2_scale
         if self.fake_quant_enabled[0] == 0:
-            return x + 0.0 * s
-        zp = self.zero_point.reshape(()).to(x.dtype)
+            return x + 0.0 * s.sum()
+        s = self._along(s, x)
+        zp = self._along(self.zero_point, x).to(x.dtype)
         q = x / s + zp
         q = q + (torch.round(q) - q).detach()
         q = torch.clamp(q, self.quant_min, self.quant_max)
@@ -108,13 +120,19 @@ def start_learning(model: nn.Module) -> int:
     return n
 
 
+def _largest(change: torch.Tensor) -> float:
+    flat = change.reshape(-1)
+    return float(flat[flat.abs().argmax()])
+
+
 def learned_record(model: nn.Module) -> dict[str, object] | None:
     """How far learning moved the scales from their calibrated values (the stage's ``details.learned_scales``):
     how many quantizers learned, and the log2 change of each scale (for pow2 schemes: whole exponent steps)."""
     mods = [m for m in model.modules() if isinstance(m, LearnedScaleFakeQuantize) and m.learning[0] == 1]
     if not mods:
         return None
-    steps = [float(torch.log2(m.scale.double() / m.start_scale.double()).reshape(-1)[0]) for m in mods]
+    # per quantizer, its largest change (per-channel weights: over the channels)
+    steps = [_largest(torch.log2(m.scale.double() / m.start_scale.double())) for m in mods]
     weight = [isinstance(m.activation_post_process, WeightObserver) for m in mods]
     return {
         "quantizers": len(mods),

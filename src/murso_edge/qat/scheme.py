@@ -34,7 +34,7 @@ class QatScheme(BaseModel):
     keep_float: list[str] = []
     float_head_outputs: bool = True  # the Gemms' outputs (the pose itself) stay float, as in the PTQ artifact
     # activations: every activation scale learned in log2 from its calibrated value (qat/learned.py, TQT); all:
-    # the per-tensor weight scales too (from the weights' own scale); off: the observers' ranges (moving average)
+    # the weight scales too (per tensor or per channel, from the weights' own scale); off: the observers' ranges
     learn_scales: Literal["off", "activations", "all"] = "off"
     # below 8 bits (issue 26): module-path globs -> weight bits in {2, 3, 4, 8} (symmetric, narrow range
     # [-(2^(b-1)-1), 2^(b-1)-1] in the int8 container) and -> bits of the layer's *input* activation in {4, 8}
@@ -46,8 +46,6 @@ class QatScheme(BaseModel):
     def _check(self) -> QatScheme:
         if self.pow2 and self.weights != "per_tensor":
             raise ValueError("pow2 scales need per_tensor weights (one shift per layer)")
-        if self.learn_scales == "all" and self.weights != "per_tensor":
-            raise ValueError("learn_scales: all learns one scale per weight tensor: it needs per_tensor weights")
         if self.pow2_rounding != "up" and not self.pow2:
             raise ValueError("pow2_rounding is set but pow2 is not: set pow2: true")
         tables = (("weight_bits", self.weight_bits, WEIGHT_BITS), ("input_bits", self.input_bits, INPUT_BITS))
