@@ -242,6 +242,20 @@ def test_set_reaches_into_the_stage_list(stages_run, tmp_path):
     assert rep2["candidates"]["int8"]["sha256"] == rep["candidates"]["int8"]["sha256"]  # same seed, same bytes
 
 
+def test_eval_after_stages_false_skips_only_the_stage_scores(stages_run, tmp_path):
+    rec, out, rep = stages_run
+    r = _run(rec, "eval.after_stages=false", f"output={tmp_path / 'ns'}")
+    assert r.exit_code == 0, r.output
+    rep2 = json.loads((tmp_path / "ns" / "report.json").read_text())
+    assert rep["stages"][0]["metrics"] is not None and rep["stages"][0]["changed"] is True
+    assert rep2["stages"][0]["metrics"] is None and rep2["stages"][0]["changed"] is True  # fold_bn changed it
+    for name, c in rep["candidates"].items():  # the candidates and their figures are the same
+        assert rep2["candidates"][name]["sha256"] == c["sha256"]
+        assert rep2["candidates"][name]["metrics"]["esa"] == c["metrics"]["esa"]
+    md = (tmp_path / "ns" / "report.md").read_text()
+    assert "| 0 | fold_bn |" in md and "(not scored: eval.after_stages false)" in md
+
+
 def test_final_must_name_a_candidate(tmp_path):
     rec = _write(tmp_path, "bad", {"format_version": 2, "stages": [{"kind": "ptq", "name": "a"}], "final": "b",
                                    "output": str(tmp_path / "o")})  # fmt: skip

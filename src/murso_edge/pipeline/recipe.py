@@ -58,6 +58,9 @@ class EvalData(_Strict):
     seed: int | None = Field(None, ge=0)
     # shifted sets every model is also scored on (scene presets, SPEED / SPEED+ folders): pipeline/shift.py
     shift: ShiftList = None
+    # score the torch model after each stage that changes it (report.json stages[].metrics); false skips those
+    # evaluations (one per pruning stage, each as long as the baseline's) and keeps every candidate's figure
+    after_stages: bool = True
 
     @model_validator(mode="after")
     def _seed_is_synthetic(self) -> EvalData:

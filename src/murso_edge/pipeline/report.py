@@ -111,7 +111,8 @@ def render_markdown(r: dict[str, Any]) -> str:
     ]
     for s in r["stages"]:
         m = s["metrics"]
-        figs = f"{m['esa']:.5f} | {m['e_q_deg']:.3f} | {m['e_t_rel']:.5f}" if m else "(unchanged) | | "
+        skipped = "(not scored: eval.after_stages false) | | " if s.get("changed") else "(unchanged) | | "
+        figs = f"{m['esa']:.5f} | {m['e_q_deg']:.3f} | {m['e_t_rel']:.5f}" if m else skipped
         lines.append(
             f"| {s['index']} | {s['name']} | {s['params']:,} | {s['param_bytes']:,} | {figs} | {s['seconds']} "
             f"| {', '.join(s['candidates'])} |"

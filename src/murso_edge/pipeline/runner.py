@@ -178,7 +178,10 @@ def _run_in(
             "param_bytes": _param_bytes_fp32(working),
             "precision": FP32.label,  # the working model between stages is float
             "seconds": None,
-            "metrics": evaluate_torch(working, f"after {cfg.kind}") if outcome.changed else None,
+            "changed": outcome.changed,
+            "metrics": evaluate_torch(working, f"after {cfg.kind}")
+            if outcome.changed and recipe.eval.after_stages
+            else None,
             "candidates": [c.name for c in outcome.candidates],
             "details": outcome.details,
         }
