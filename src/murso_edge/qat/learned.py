@@ -15,7 +15,8 @@ are fixed when it wraps the model) does not follow. So this quantizer extends to
 - until :meth:`LearnedScaleFakeQuantize.start_learning` it *is* that FakeQuantize with murso-edge's observer
   (calibration: min/max, then the ``mse`` exponent choice); learning starts from the calibrated scale;
 - while learning (observer enabled), ``scale = 2^round(log2_scale)`` for pow2 schemes (``2^log2_scale`` otherwise)
-  and the fake quantization is written out in autograd terms, so the gradient reaching the scale is LSQ's:
+  and the fake quantization is torch's fused learnable kernel (twice as fast on CPU as the same in autograd
+  terms, measured on one activation tensor), so the gradient reaching the scale is LSQ's:
   ``round(x/s) - x/s`` inside the range, ``q_min - z`` / ``q_max - z`` where a value clips; the zero point stays
   the calibrated one (0 for symmetric int8, and for uint8 after a ReLU6);
 - once frozen (``disable_observer``, the stage's ``freeze_observers_after_images``), the scale buffer is fixed and
@@ -23,7 +24,7 @@ are fixed when it wraps the model) does not follow. So this quantizer extends to
 - ``calculate_qparams`` returns the scale buffer, so bias scales (``s_in * s_w``), ``convert_pt2e`` and the ONNX
   file carry the learned scale, exactly the one the last training forward used.
 
-Rounding is half-to-even (``torch.round``), as ONNX QuantizeLinear and ``torch.fake_quantize_per_tensor_affine``.
+Rounding is half-to-even (the kernels' ``nearbyint``), as ONNX QuantizeLinear and ``torch.fake_quantize_per_tensor_affine``.
 """
 
 from __future__ import annotations
@@ -70,14 +71,6 @@ class LearnedScaleFakeQuantize(FakeQuantize):
         self.log2_scale.data = log2 if self.is_per_channel else log2.reshape(())
         self.learning[0] = 1
 
-    def _along(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """``t`` shaped to broadcast against ``x``: a scalar per tensor, a vector along ``ch_axis`` per channel."""
-        if not self.is_per_channel:
-            return t.reshape(())
-        shape = [1] * x.dim()
-        shape[self.ch_axis] = -1
-        return t.reshape(shape)
-
     def learned_scale(self) -> torch.Tensor:
         """The scale the parameter stands for: 2^log2_scale, its exponent rounded (straight through) for pow2."""
         e = self.log2_scale
@@ -96,12 +89,16 @@ class LearnedScaleFakeQuantize(FakeQuantize):
             s = self.scale.reshape(self.log2_scale.shape) + 0.0 * self.log2_scale
         if self.fake_quant_enabled[0] == 0:
             return x + 0.0 * s.sum()
-        s = self._along(s, x)
-        zp = self._along(self.zero_point, x).to(x.dtype)
-        q = x / s + zp
-        q = q + (torch.round(q) - q).detach()
-        q = torch.clamp(q, self.quant_min, self.quant_max)
-        return (q - zp) * s
+        # torch's fused LSQ kernels: the same forward as torch.fake_quantize_*_affine (what the observers' grid
+        # and onnxruntime compute) and, in one pass, the gradient above; the zero point is a constant here
+        zp = self.zero_point.to(torch.float32)
+        if self.is_per_channel:
+            return torch._fake_quantize_learnable_per_channel_affine(
+                x, s.reshape(-1), zp.reshape(-1), self.ch_axis, self.quant_min, self.quant_max, 1.0
+            )
+        return torch._fake_quantize_learnable_per_tensor_affine(
+            x, s.reshape(1), zp.reshape(1), self.quant_min, self.quant_max, 1.0
+        )
 
     @torch.jit.export
     def calculate_qparams(self) -> tuple[torch.Tensor, torch.Tensor]:
