@@ -108,7 +108,7 @@ def test_optimizer_gives_scales_their_own_group_and_the_schedule_scales_it():
 
 
 @pytest.mark.slow
-def test_learn_all_scales_learns_per_tensor_weight_scales_too():
+def test_learn_all_scales_learns_weight_scales_too():
     from pydantic import ValidationError
 
     from murso_edge.model import MobileURSONet
@@ -129,6 +129,13 @@ def test_learn_all_scales_learns_per_tensor_weight_scales_too():
         assert m.scale.item() == m.activation_post_process.calculate_qparams()[0].item()
     rec = learned_record(prepared)
     assert rec["weight_quantizers"] == 54 and rec["changed"] == 0
+    # per-channel weights learn too, and the record counts them as weight quantizers (one vector of scales each)
+    scheme = QatScheme(weights="per_channel", activations="int8", learn_scales="all")
+    prepared, _ = prepare_qat_model(MobileURSONet(bins=4, position_encoding="uv_logz").eval(), scheme, (40, 64))
+    calibrate(prepared, [np.random.default_rng(0).standard_normal((4, 3, 40, 64)).astype(np.float32)])
+    per_channel = [m for m in prepared.modules() if isinstance(m, LearnedScaleFakeQuantize) and m.is_per_channel]
+    assert len(per_channel) == 54 and all(m.log2_scale.dim() == 1 and m.log2_scale.numel() > 1 for m in per_channel)
+    assert learned_record(prepared)["weight_quantizers"] == 54
 
 
 def test_per_channel_weight_scales_learn_one_log2_each_by_hand():

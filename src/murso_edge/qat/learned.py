@@ -33,7 +33,7 @@ import torch
 from torch import nn
 from torchao.quantization.pt2e import FakeQuantize
 
-from murso_edge.qat.observers import WeightObserver
+from murso_edge.qat.observers import PerChannelWeightObserver, WeightObserver
 
 SCALE_PARAM = "log2_scale"  # parameter name suffix the optimiser puts in its own group (``scale_lr``)
 
@@ -130,7 +130,7 @@ def learned_record(model: nn.Module) -> dict[str, object] | None:
         return None
     # per quantizer, its largest change (per-channel weights: over the channels)
     steps = [_largest(torch.log2(m.scale.double() / m.start_scale.double())) for m in mods]
-    weight = [isinstance(m.activation_post_process, WeightObserver) for m in mods]
+    weight = [isinstance(m.activation_post_process, (WeightObserver, PerChannelWeightObserver)) for m in mods]
     return {
         "quantizers": len(mods),
         "changed": sum(abs(d) > 1e-6 for d in steps),
