@@ -24,7 +24,8 @@ are fixed when it wraps the model) does not follow. So this quantizer extends to
 - ``calculate_qparams`` returns the scale buffer, so bias scales (``s_in * s_w``), ``convert_pt2e`` and the ONNX
   file carry the learned scale, exactly the one the last training forward used.
 
-Rounding is half-to-even (the kernels' ``nearbyint``), as ONNX QuantizeLinear and ``torch.fake_quantize_per_tensor_affine``.
+Rounding is half-to-even (the kernels' ``nearbyint``), as ONNX QuantizeLinear and
+``torch.fake_quantize_per_tensor_affine``.
 """
 
 from __future__ import annotations
