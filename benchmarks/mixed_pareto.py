@@ -35,12 +35,20 @@ def main() -> None:
         for c in rep["candidates"].values():
             nbytes = c.get("param_bytes_packed", c["param_bytes"])
             d = c["degradation"]
-            label = f"{rep.get('recipe', {}).get('name', Path(rp).parent.name)}:{c['name']}"
+            # the output folder names the run: runs of one recipe with other --set values share its name
+            label = f"{Path(rp).parent.name}:{c['name']}"
             ours.append((label, nbytes, c["metrics"]["esa"], d["esa_rel"], d.get("esa_rel_se")))
+    # points at the same bytes (runs of one plan): their labels stacked above the group's highest point
+    top: dict[int, float] = {}
+    for _, nbytes, esa, _, _ in ours:
+        top[nbytes] = max(top.get(nbytes, esa), esa)
+    seen: dict[int, int] = {}
     for label, nbytes, esa, rel, se in ours:
+        k = seen[nbytes] = seen.get(nbytes, -1) + 1
         ax.errorbar(nbytes, esa, yerr=(se or 0) * esa / max(1 + rel, 1e-9), fmt="o", ms=6)
-        ax.annotate(f"{label}\n{100 * rel:+.1f} %", (nbytes, esa), fontsize=7, xytext=(4, 4),
-                    textcoords="offset points")  # fmt: skip
+        ax.annotate(f"{label} {100 * rel:+.1f} %", (nbytes, esa), fontsize=7, textcoords="data",
+                    xytext=(nbytes * 1.06, top[nbytes] + 0.006 + 0.011 * k),
+                    arrowprops={"arrowstyle": "-", "lw": 0.4, "color": "0.5"})  # fmt: skip
     for p in args.point:
         label, nbytes, esa = p.rsplit(":", 2)
         ax.plot(float(nbytes), float(esa), "s", color="grey")
