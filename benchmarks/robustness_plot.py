@@ -169,7 +169,8 @@ def main() -> None:
             pts += jsonl_point(f)
         else:
             pts += report_points(f)
-    fig, ax = plt.subplots(figsize=(11, 5))
+    cols = 1 + len(pts) // 24  # a legend column per 24 points, and the figure as tall as one column needs
+    fig, ax = plt.subplots(figsize=(8 + 5.2 * cols, max(5.0, 0.16 * -(-len(pts) // cols) + 1.0)))
     for i, (label, x, xe, y, ye) in enumerate(pts):
         ax.errorbar(x, y, xerr=xe, yerr=ye, fmt="o", color=f"C{i % 10}", label=f"{label}: {x:.3f} / {y:.3f}")
         print(f"{label}\tin-domain {x:.4f} +- {xe:.4f}\tshifted mean {y:.4f} +- {ye:.4f}\tG {y / x:.2f}")
@@ -184,7 +185,7 @@ def main() -> None:
         title="Robustness: in-domain vs shifted ESA (lower is better)",
     )
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), ncol=cols)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     print(f"wrote {out}")
