@@ -17,14 +17,9 @@ COPIES = {
     "qat-int8-pow2-broad-8bins.yaml": ("qat-int8-pow2.yaml", "models/broad-8bins.pt"),
     "prune-broad-16bins.yaml": ("prune-16bins.yaml", "models/broad-16bins.pt"),
     "int8-broad-16bins-pruned.yaml": ("int8-16bins-pruned.yaml", "out/robustness/prune-broad-16bins/model.pt"),
-    # the same recipes on the released learning-without-forgetting models
-    "int8-robust-8bins.yaml": ("int8.yaml", "models/robust-8bins.pt"),
-    "qat-int8-robust-8bins.yaml": ("qat-int8.yaml", "models/robust-8bins.pt"),
-    "qat-int8-per-tensor-robust-8bins.yaml": ("qat-int8-per-tensor.yaml", "models/robust-8bins.pt"),
-    "qat-int8-pow2-robust-8bins.yaml": ("qat-int8-pow2.yaml", "models/robust-8bins.pt"),
-    "prune-robust-16bins.yaml": ("prune-16bins.yaml", "models/robust-16bins.pt"),
-    "int8-robust-16bins-pruned.yaml": ("int8-16bins-pruned.yaml", "out/robustness/prune-robust-16bins/model.pt"),
 }
+# the same recipes on the released learning-without-forgetting models (models/robust-*)
+COPIES |= {k.replace("broad", "robust"): (orig, m.replace("broad", "robust")) for k, (orig, m) in COPIES.items()}
 
 
 def test_every_robustness_recipe_is_listed():
