@@ -12,9 +12,8 @@ measured sensitivity under a packed-bytes budget and/or an ESA limit, then recov
 4. Accuracy control (``accuracy_control``, with ``max_esa_rel``): the fake-quantized model's ESA change on
    ``validation.n`` validation images (never the test images; 500 by default, not the sensitivity's few: the
    paired standard error of 64 images is ~2.5 %, as large as a 3 % limit) is measured; while it exceeds
-   ``max_esa_rel``, the
-   lowered layers with the highest measured sensitivity are raised one step and QAT runs again, at most
-   ``rounds`` times. When the limit still does not hold, the stage says so in one line and the report's
+   ``max_esa_rel``, the lowered layers with the highest measured sensitivity are raised one step and QAT runs
+   again, at most ``rounds`` times. When the limit still does not hold, the stage says so in one line and the report's
    ``details.accuracy_control.met`` is false. A verdict closer to the limit than two standard errors is
    recorded as ``conclusive: false`` and said in one line, so a "met" that the images cannot carry is not read
    as one.
@@ -50,11 +49,10 @@ class AccuracyControl(BaseModel):
 
 
 class ValidationCheck(BaseModel):
-    """The images ``max_esa_rel`` is checked on after QAT: validation split, sized to the limit's precision."""
+    """The images ``max_esa_rel`` is checked on after QAT: the validation split, sized to the limit's precision."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    split: Literal["val"] = "val"
     seed: int | None = 1
     n: int = Field(500, ge=8)
 
@@ -228,7 +226,7 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
         change = None
         if cfg.max_esa_rel is not None:
             if images is None:
-                images = _images(ctx, cfg.validation.split, cfg.validation.n, cfg.validation.seed)
+                images = _images(ctx, "val", cfg.validation.n, cfg.validation.seed)
             change = _val_change(fq, model, images, cfg.sensitivity.batch_size)
         rounds.append({"weight_bits": dict(weight_bits), "val": change, "images": details["images"]})
         met, conclusive = verdict(change, cfg.max_esa_rel)
