@@ -398,3 +398,34 @@ def test_sensitivity_command_writes_table_json_and_plot(tmp_path, tiny_checkpoin
     table = (out / "sensitivity.md").read_text()
     assert table.count("\n") == 2 + 54 and "| features.0.0 |" in table
     assert png.stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_qat_stage_with_narrow_bits_writes_qcdq(tmp_path, tiny_checkpoint):
+    """A plain ``qat`` stage given ``scheme.weight_bits`` / ``input_bits`` (the bits fixed by hand rather than
+    searched) must write the QCDQ form too: without the Clips, onnxruntime would run its 4-bit inputs at 8 bits and
+    the packed bytes would count 8-bit weights. Checked against the artifact itself and the torch fake-quant ESA."""
+    import json
+
+    import yaml
+    from typer.testing import CliRunner
+
+    from murso_edge.cli.main import app
+
+    rec = _mixed_recipe(tmp_path, tiny_checkpoint, {})
+    recipe = yaml.safe_load(rec.read_text())
+    recipe["stages"] = [{"kind": "qat", "name": "w-fixed", "images": 16, "batch_size": 8, "calibration_images": 8,
+                         "scheme": {"weights": "per_channel", "activations": "int8", "weight_bits": WEIGHT_BITS,
+                                    "input_bits": INPUT_BITS}}]  # fmt: skip
+    rec.write_text(yaml.safe_dump(recipe))
+    r = CliRunner().invoke(app, ["quantize", "--recipe", str(rec)])
+    assert r.exit_code == 0, r.output
+    cand = json.loads((tmp_path / "out" / "report.json").read_text())["candidates"]["w-fixed"]
+    assert cand["precision"] == "mixed"
+    art = tmp_path / "out" / cand["file"]
+    ranges = _clip_ranges(onnx.load(str(art)))
+    assert ranges["/features/features.5/conv/conv.2/Conv:w"] == (-3, 3)
+    assert ranges["/pos/pos.0/Gemm:x"] == (-8, 7)
+    assert cand["param_bytes_packed"] == analyse(art).param_bytes_packed < cand["param_bytes"]
+    # the artifact computes what the fake-quantized torch graph computed: the same ESA on the same images
+    assert cand["metrics"]["esa"] == pytest.approx(cand["torch_metrics"]["esa"], rel=1e-5)

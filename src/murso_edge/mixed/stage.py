@@ -34,8 +34,8 @@ from murso_edge.errors import UserError
 from murso_edge.export.artifacts import artifact_filename
 from murso_edge.pipeline.base import Candidate, ModelShape, SettingError, StageContext, StageOutcome
 from murso_edge.pipeline.registry import register_stage
-from murso_edge.precision import Precision
 from murso_edge.progress import say
+from murso_edge.qat.qcdq_layers import layer_shapes
 from murso_edge.qat.scheme import INPUT_BITS, WEIGHT_BITS
 from murso_edge.qat.stage import QatSettings
 from murso_edge.sensitivity import SensitivitySettings
@@ -125,18 +125,6 @@ class MixedPrecisionSettings(QatSettings):
             raise SettingError("param_bytes", str(exc)) from None
 
 
-def _shapes(model: torch.nn.Module, keep_float: list[str]) -> dict[str, tuple[int, int]]:
-    import fnmatch
-
-    out = {}
-    for name, m in model.named_modules():
-        if not isinstance(m, (torch.nn.Conv2d, torch.nn.Linear)):
-            continue
-        if not any(fnmatch.fnmatchcase(name, p) for p in keep_float):
-            out[name] = (int(m.weight.numel()), int(m.weight.shape[0]))
-    return out
-
-
 def _images(ctx: StageContext, split: str, n: int, seed: int | None):
     from murso_edge.data.sources import open_dataset
     from murso_edge.sensitivity import load_images
@@ -158,7 +146,7 @@ def _sensitivity(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> dict[
         layers = {r["layer"] for r in rows}
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise UserError(f"{path}: field 'sensitivity_file': not a sensitivity result ({exc})") from None
-    missing = sorted(set(_shapes(model, [])) - layers)
+    missing = sorted(set(layer_shapes(model, [])) - layers)
     if missing:
         raise UserError(f"{path}: field 'sensitivity_file': no rows for layer {missing[0]!r} of this model")
     return result
@@ -197,7 +185,7 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
     from murso_edge.qat.stage import train_qat
 
     name = ctx.claim_name(cfg.candidate_names()[0])
-    shapes = _shapes(model, cfg.scheme.keep_float)
+    shapes = layer_shapes(model, cfg.scheme.keep_float)
     budget = cfg.budget_bytes()
     floor = minimum_bytes(shapes, cfg.weight_choices, cfg.keep_8bit)
     if budget is not None and floor > budget:
@@ -255,8 +243,7 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
 
     say(f"mixed_precision: exporting {path.name} (QCDQ: narrowed int8 ranges)")
     export_qcdq(fq.graph, scheme, list(shapes), replace(ctx.meta, model=model.config), path)
-    precision = Precision(8, 8, cfg.scheme.pow2, tuple(weight_bits.items()) + tuple(
-        (p, None) for p in cfg.scheme.keep_float), tuple(inputs.items()))  # fmt: skip
+    precision = scheme.precision()
     details["mixed"] = {
         "plan": plan.record(),
         "sensitivity": {"n_images": result["n_images"], "file": cfg.sensitivity_file,

@@ -17,6 +17,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, model_validator
 
 from murso_edge.compress.pow2 import Pow2Rounding  # the PTQ rewrite's rules (numpy/onnx: no torchao to import)
+from murso_edge.precision import Precision
 
 WEIGHT_BITS = frozenset({2, 3, 4, 8})
 INPUT_BITS = frozenset({4, 8})
@@ -91,6 +92,19 @@ class QatScheme(BaseModel):
     def every_layer(self) -> bool:
         """True when no Conv/Gemm may run in float (the accelerator schemes)."""
         return not self.keep_float
+
+    @property
+    def narrowed(self) -> bool:
+        """Some layer goes below 8 bits: the artifact must be QCDQ (Clips), or ONNX would run it at 8."""
+        return any(b != 8 for b in self.weight_bits.values()) or any(b != 8 for b in self.input_bits.values())
+
+    def precision(self) -> Precision:
+        """What the artifact computes: int8 with the ``keep_float`` layers in float and the narrowed patterns at
+        their bits (the weight patterns in ``layers``, the input-activation ones in ``input_layers``)."""
+        narrow = tuple((p, b) for p, b in self.weight_bits.items() if b != 8)
+        floats = tuple((p, None) for p in dict.fromkeys(self.keep_float) if p not in self.weight_bits)
+        inputs = tuple((p, b) for p, b in self.input_bits.items() if b != 8)
+        return Precision(8, 8, self.pow2, narrow + floats, inputs)
 
     def describe(self) -> dict[str, object]:
         """The candidate's ``scheme`` entry in the report."""

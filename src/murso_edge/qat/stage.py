@@ -24,7 +24,6 @@ from murso_edge.export.artifacts import artifact_filename
 from murso_edge.model.ursonet import MobileURSONet
 from murso_edge.pipeline.base import Candidate, StageContext, StageOutcome, StageSettings
 from murso_edge.pipeline.registry import register_stage
-from murso_edge.precision import int8
 from murso_edge.progress import say
 from murso_edge.qat.exponent_search import ExponentSearch
 from murso_edge.qat.scheme import QatScheme
@@ -210,6 +209,8 @@ def run_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> StageO
     from murso_edge.qat.check import describe_qdq
     from murso_edge.qat.export import export_qdq
     from murso_edge.qat.prepare import convert
+    from murso_edge.qat.qcdq import export_qcdq
+    from murso_edge.qat.qcdq_layers import layer_shapes
 
     name = ctx.claim_name(cfg.candidate_names()[0])
     fq, details = train_qat(cfg, model, ctx)
@@ -218,8 +219,12 @@ def run_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> StageO
     torch_metrics = ctx.evaluate_torch(fq, f"{name} (torch fake-quant)")
     meta = dataclasses.replace(ctx.meta, model=model.config)
     path = ctx.stage_dir / artifact_filename(name)
-    say(f"qat: converting and exporting {path.name} (convert_pt2e, dynamo ONNX exporter)")
-    export_qdq(convert(fq.graph), meta, path)
+    if cfg.scheme.narrowed:  # bits below 8: only the Clips of the QCDQ form make ONNX compute them (qat/qcdq.py)
+        say(f"qat: converting and exporting {path.name} (QCDQ: narrowed int8 ranges)")
+        export_qcdq(fq.graph, cfg.scheme, list(layer_shapes(model, cfg.scheme.keep_float)), meta, path)
+    else:
+        say(f"qat: converting and exporting {path.name} (convert_pt2e, dynamo ONNX exporter)")
+        export_qdq(convert(fq.graph), meta, path)
     check = describe_qdq(path)
     details["artifact"] = {
         k: check[k] for k in ("n_quantize", "n_dequantize", "all_pow2", "weight_scales_scalar", "float_layers")
@@ -228,9 +233,10 @@ def run_qat(cfg: QatSettings, model: MobileURSONet, ctx: StageContext) -> StageO
         raise RuntimeError(f"{path.name}: layers left in float in an every-layer scheme: {check['float_layers']}")
     if cfg.scheme.pow2 and not check["all_pow2"]:
         raise RuntimeError(f"{path.name}: scales that are not powers of two: {check['not_pow2'][:5]}")
-    scheme = {"engine": "torchao PT2E QAT (prepare_qat_pt2e / convert_pt2e), dynamo ONNX export"}
+    engine = "QCDQ export (Clip-narrowed int8 containers)" if cfg.scheme.narrowed else "dynamo ONNX export"
+    scheme = {"engine": f"torchao PT2E QAT (prepare_qat_pt2e / convert_pt2e), {engine}"}
     scheme.update(cfg.scheme.describe())
-    precision = int8(cfg.scheme.pow2, cfg.scheme.keep_float)
+    precision = cfg.scheme.precision()
     cand = Candidate(name, precision, path, scheme=scheme, torch_metrics=torch_metrics)
     return StageOutcome(model=model, candidates=[cand], details=details, changed=False)
 
