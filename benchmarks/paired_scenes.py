@@ -4,6 +4,9 @@ Used for the replay fine-tunes of issue 25 (recipes/train-mix-*.yaml) against th
 preset's own seed (the test split's, 3, where it has none), as ``benchmarks/shift_eval.py`` renders:
 
     python benchmarks/paired_scenes.py models/broad-16bins.pt runs/mix-16bins/model.pt 500 v1 broad shift-glare
+
+``NAME@SEED`` renders a preset on another seed (``v1@71``: 2,000 v1 images nobody chose, for a figure that must not
+depend on the test seed).
 """
 
 from __future__ import annotations
@@ -25,8 +28,9 @@ def main() -> None:
     (pa, meta), (pb, _) = open_predictor(path_a, expect_bins="any"), open_predictor(path_b, expect_bins="any")
     cam = Camera.speed().resized(meta.preprocessing.input_width, meta.preprocessing.input_height)
     for name in names:
+        name, _, seed_text = name.partition("@")
         preset = load_scene(name)
-        seed = preset.seed if preset.seed is not None else SPLIT_SEEDS["test"]
+        seed = int(seed_text) if seed_text else preset.seed if preset.seed is not None else SPLIT_SEEDS["test"]
         data = SyntheticDataset(seed, n, cam, preset.scene)
         sa = score_predictions(predict_dataset(pa, data, meta.preprocessing, 32))["per_image"]["score"]
         sb = score_predictions(predict_dataset(pb, data, meta.preprocessing, 32))["per_image"]["score"]
