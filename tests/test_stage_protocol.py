@@ -27,7 +27,7 @@ from murso_edge.cli.main import app
 from murso_edge.export.artifacts import artifact_filename, module_path
 from murso_edge.export.onnx_graph import export_onnx, prune_unused, save_onnx_atomic
 from murso_edge.pipeline.base import Candidate, StageOutcome, StageSettings
-from murso_edge.pipeline.registry import register_stage
+from murso_edge.pipeline.registry import BUILTIN_MODULES, register_stage
 from murso_edge.precision import FP32, INT8, INT8_POW2, Precision
 
 runner = CliRunner()
@@ -388,3 +388,17 @@ def test_precision_labels_records_and_names():
         Precision.of_candidate({"precision": "fp32", "numerics": INT8.record()})
     with pytest.raises(ValueError):
         Precision.parse("int8ish")
+
+
+@pytest.mark.parametrize("module", BUILTIN_MODULES)
+def test_each_builtin_stage_module_imports_first(module):
+    """A script that imports one stage module before anything else (``from murso_edge.qat.stage import
+    QatSettings``) gets it, with every built-in kind registered: a built-in's registration used to load the others,
+    and ``mixed.stage`` then imported the half-made ``qat.stage`` (ImportError)."""
+    import subprocess
+    import sys
+
+    code = f"import {module}; from murso_edge.pipeline.registry import stages; print(sorted(stages()))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-600:]
+    assert {"qat", "mixed_precision", "finetune", "ptq"} <= set(eval(out.stdout))  # noqa: S307 - our own print

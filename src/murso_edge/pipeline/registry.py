@@ -59,7 +59,11 @@ def register_stage(settings: type[StageSettings], run: StageFn) -> StageSpec:
     """Add a stage kind to the table (idempotent for the same class; another class under a taken kind is a bug)."""
     if not (isinstance(settings, type) and issubclass(settings, StageSettings)):
         raise TypeError(f"{settings!r} is not a StageSettings subclass")
-    _load_builtins()  # built-ins first, whoever registers first (the order of the kinds an error lists)
+    # a plugin's kind is checked against the built-ins, so those load first; a built-in does not load the others
+    # (it is itself being imported: ``import murso_edge.qat.stage`` alone would come back to its half-made module
+    # through ``mixed.stage``), and ``stages()`` orders the kinds whoever registered first
+    if settings.__module__ not in BUILTIN_MODULES:
+        _load_builtins()
     spec = StageSpec(settings, run)
     old = _TABLE.get(spec.kind)
     if old is not None and old.settings is not settings:

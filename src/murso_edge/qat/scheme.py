@@ -102,7 +102,7 @@ class QatScheme(BaseModel):
         """What the artifact computes: int8 with the ``keep_float`` layers in float and the narrowed patterns at
         their bits (the weight patterns in ``layers``, the input-activation ones in ``input_layers``)."""
         narrow = tuple((p, b) for p, b in self.weight_bits.items() if b != 8)
-        floats = tuple((p, None) for p in dict.fromkeys(self.keep_float) if p not in self.weight_bits)
+        floats = tuple((p, None) for p in dict.fromkeys(self.keep_float))
         inputs = tuple((p, b) for p, b in self.input_bits.items() if b != 8)
         return Precision(8, 8, self.pow2, narrow + floats, inputs)
 
