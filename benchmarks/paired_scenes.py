@@ -39,6 +39,7 @@ def main() -> None:
             "scene": name, "seed": seed, "n_images": len(d), "esa_a": float(sa.mean()), "esa_b": float(sb.mean()),
             "diff": float(d.mean()), "diff_se": float(d.std(ddof=1) / np.sqrt(len(d))),
             "rel": float(d.mean() / sa.mean()), "rel_se": float(d.std(ddof=1) / np.sqrt(len(d)) / sa.mean()),
+            "esa_a_se": float(sa.std(ddof=1) / np.sqrt(len(sa))), "esa_b_se": float(sb.std(ddof=1) / np.sqrt(len(sb))),
         }  # fmt: skip
         print(json.dumps(row), flush=True)
 

@@ -68,3 +68,26 @@ def test_flip_split_by_hand():
     assert (r["flips"], r["up"], r["down"]) == (1, 1, 0)
     assert r["flips_pct"] == pytest.approx(100 * math.pi / 4) and r["rest_pct"] == pytest.approx(-5.0)
     assert r["rest_mean_abs"] == pytest.approx(0.4 / 3)
+
+
+def test_pool_paired_by_hand():
+    """benchmarks/pool_paired.py: seed A, 100 images, ESA 0.2 -> 0.3 (paired SE 0.01); seed B, 300 images, 0.4 ->
+    0.3 (paired SE 0.02). Pooled: a = (20 + 120) / 400 = 0.35, b = 0.3, difference -0.05, SE sqrt((100 * 0.01)^2 +
+    (300 * 0.02)^2) / 400 = sqrt(37) / 400, relative -0.05 / 0.35."""
+    import importlib.util
+    import math
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "pool_paired.py"
+    spec = importlib.util.spec_from_file_location("pool_paired", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rows = [
+        {"scene": "v1", "seed": 3, "n_images": 100, "esa_a": 0.2, "esa_b": 0.3, "diff_se": 0.01},
+        {"scene": "v1", "seed": 71, "n_images": 300, "esa_a": 0.4, "esa_b": 0.3, "diff_se": 0.02},
+    ]
+    r = mod.pool(rows)
+    assert (r["n_images"], r["seeds"]) == (400, [3, 71])
+    assert r["esa_a"] == pytest.approx(0.35) and r["esa_b"] == pytest.approx(0.3)
+    assert r["diff"] == pytest.approx(-0.05) and r["diff_se"] == pytest.approx(math.sqrt(37) / 400)
+    assert r["rel"] == pytest.approx(-0.05 / 0.35) and "esa_b_se" not in r

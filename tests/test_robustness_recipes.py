@@ -19,7 +19,10 @@ COPIES = {
     "int8-broad-16bins-pruned.yaml": ("int8-16bins-pruned.yaml", "out/robustness/prune-broad-16bins/model.pt"),
 }
 # the same recipes on the released learning-without-forgetting models (models/robust-*)
-COPIES |= {k.replace("broad", "robust"): (orig, m.replace("broad", "robust")) for k, (orig, m) in COPIES.items()}
+BROAD = dict(COPIES)
+COPIES |= {k.replace("broad", "robust"): (orig, m.replace("broad", "robust")) for k, (orig, m) in BROAD.items()}
+# and on the second robust release (models/robust2-*: the LwF rounds that meet the v1 aims)
+COPIES |= {k.replace("broad", "robust2"): (orig, m.replace("broad", "robust2")) for k, (orig, m) in BROAD.items()}
 
 
 def test_every_robustness_recipe_is_listed():
@@ -38,7 +41,7 @@ def test_copy_differs_from_the_shipped_recipe_in_model_name_and_output_only(name
     assert rest == {k: v for k, v in shipped.items() if k not in ("model", "name", "output")}
 
 
-@pytest.mark.parametrize("model", ["broad", "robust"])
+@pytest.mark.parametrize("model", ["broad", "robust", "robust2"])
 def test_pruned_int8_copy_reads_what_the_prune_copy_saves(model):
     prune = yaml.safe_load((ROOT / "recipes" / "robustness" / f"prune-{model}-16bins.yaml").read_text())
     int8 = yaml.safe_load((ROOT / "recipes" / "robustness" / f"int8-{model}-16bins-pruned.yaml").read_text())
