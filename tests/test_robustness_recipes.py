@@ -69,3 +69,19 @@ def test_stem_ablation_starts_as_the_per_tensor_qat_recipe():
 
     r = load_recipe(path)
     assert [s.keep_float for s in r.stages[2:]] == [[], ["features.0.0"], []]
+
+
+def test_distill_only_prune_ablation_changes_only_the_finetunes_labels_and_batchnorm():
+    """docs/robustness.md compares it with the robust2 prune copy: only the fine-tune's label weight and BatchNorm."""
+    abl = yaml.safe_load((ROOT / "recipes/robustness/ablation/prune-robust2-16bins-distill-only.yaml").read_text())
+    copy = yaml.safe_load((ROOT / "recipes/robustness/prune-robust2-16bins.yaml").read_text())
+    ft_abl, ft_copy = abl["stages"][2], copy["stages"][2]
+    assert ft_abl.pop("freeze_bn_after_images") == 0 and "freeze_bn_after_images" not in ft_copy
+    assert ft_abl["distill"].pop("label_weight") == 0.0 and ft_copy["distill"].pop("label_weight") == 1.0
+    assert ft_abl == ft_copy and abl["stages"][:2] == copy["stages"][:2]
+    rest = {k: v for k, v in abl.items() if k not in ("stages", "name", "output")}
+    assert rest == {k: v for k, v in copy.items() if k not in ("stages", "name", "output")}
+    from murso_edge.pipeline.recipe import load_recipe
+
+    ft = load_recipe(ROOT / "recipes/robustness/ablation/prune-robust2-16bins-distill-only.yaml").stages[2]
+    assert ft.freeze_bn_after_images == 0 and ft.distill.label_weight == 0.0
