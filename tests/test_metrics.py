@@ -51,18 +51,25 @@ def test_g_factor():
     assert g_factor(0.1555, 0.0571) == pytest.approx(2.7, abs=0.05)
 
 
+def _benchmark(name: str):
+    """A script of benchmarks/ (not a package) loaded as a module, to test its functions by hand."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def test_flip_split_by_hand():
     """benchmarks/flip_split.py: float scores 1, 1, 1, 1 (sum 4); a model at 1, 1 + pi, 0.7, 1.1: ESA +
     (pi - 0.3 + 0.1) / 4 = +73.5 %; one flip up (pi / 4 = +78.5 %), the rest (-0.3 + 0.1) / 4 = -5 %, mean
     |change| of the rest (0 + 0.3 + 0.1) / 3 = 0.1333."""
-    import importlib.util
     import math
-    from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "flip_split.py"
-    spec = importlib.util.spec_from_file_location("flip_split", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _benchmark("flip_split")
     r = mod.split(np.ones(4), np.array([1.0, 1.0 + math.pi, 0.7, 1.1]), 0.5)
     assert r["esa_rel_pct"] == pytest.approx(100 * (math.pi - 0.2) / 4)
     assert (r["flips"], r["up"], r["down"]) == (1, 1, 0)
@@ -74,14 +81,9 @@ def test_pool_paired_by_hand():
     """benchmarks/pool_paired.py: seed A, 100 images, ESA 0.2 -> 0.3 (paired SE 0.01); seed B, 300 images, 0.4 ->
     0.3 (paired SE 0.02). Pooled: a = (20 + 120) / 400 = 0.35, b = 0.3, difference -0.05, SE sqrt((100 * 0.01)^2 +
     (300 * 0.02)^2) / 400 = sqrt(37) / 400, relative -0.05 / 0.35."""
-    import importlib.util
     import math
-    from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "pool_paired.py"
-    spec = importlib.util.spec_from_file_location("pool_paired", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _benchmark("pool_paired")
     rows = [
         {"scene": "v1", "seed": 3, "n_images": 100, "esa_a": 0.2, "esa_b": 0.3, "diff_se": 0.01},
         {"scene": "v1", "seed": 71, "n_images": 300, "esa_a": 0.4, "esa_b": 0.3, "diff_se": 0.02},
