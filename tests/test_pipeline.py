@@ -287,6 +287,8 @@ def test_final_must_name_a_candidate(tmp_path):
         ({"kind": "finetune", "optim": {"lr": float("inf")}}, "optim.lr"),
         ({"kind": "finetune", "images": 16}, "less than one batch (batch_size: 32)"),  # no step would be taken
         ({"kind": "qat", "scheme": {"learn_scales": "activations"}, "scale_lr": float("nan")}, "scale_lr"),
+        ({"kind": "prune_channels", "blocks": [1], "keep": 0.5}, "blocks"),  # features.1 has no expansion
+        ({"kind": "prune_channels", "blocks": [15], "keep": 1.5}, "keep"),
     ],
 )
 def test_bad_stage_is_one_line_naming_file_and_field(stages_run, tmp_path, stage, needle):

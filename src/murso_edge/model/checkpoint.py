@@ -18,13 +18,17 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from murso_edge.errors import UserError
 from murso_edge.io import atomic_write
+from murso_edge.model.mobilenet_v2 import default_hidden_channels
 from murso_edge.model.orientation import OrientationBins
 from murso_edge.model.ursonet import MobileURSONet, ModelConfig
 
 FORMAT = "murso-edge-checkpoint"
 # v2: the model config may describe a pruned head (num_features, kept_bins, ori_rank). v1 files load unchanged.
+# v3: it may also give the backbone's expansion widths (hidden_channels, after prune_channels); written only by such
+# a model, so every other checkpoint stays v2, byte for byte as before.
 FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION_HIDDEN = 3
+READABLE_VERSIONS = (1, 2, 3)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 RESIZE_METHODS = ("area", "pil_bilinear")
@@ -72,10 +76,10 @@ class CheckpointMeta:
         d["preprocessing"]["mean"] = list(self.preprocessing.mean)
         d["preprocessing"]["std"] = list(self.preprocessing.std)
         # An unpruned model serialises exactly as in format v1 (older readers, and byte-identical artifacts).
-        for k in ("num_features", "kept_bins", "ori_rank"):
+        for k in ("num_features", "kept_bins", "ori_rank", "hidden_channels"):
             if d["model"][k] is None:
                 del d["model"][k]
-            elif k == "kept_bins":
+            elif k in ("kept_bins", "hidden_channels"):
                 d["model"][k] = list(d["model"][k])
         return d
 
@@ -92,7 +96,10 @@ class CheckpointMeta:
             raise ValueError(_schema_error(err)) from None
         m, p = s.model, s.preprocessing
         kept = None if m.kept_bins is None else tuple(m.kept_bins)
-        model = ModelConfig(m.bins, m.width_mult, m.dropout, m.position_encoding, m.num_features, kept, m.ori_rank)
+        hidden = None if m.hidden_channels is None else tuple(m.hidden_channels)
+        model = ModelConfig(
+            m.bins, m.width_mult, m.dropout, m.position_encoding, m.num_features, kept, m.ori_rank, hidden
+        )
         pre = Preprocessing(p.input_width, p.input_height, p.grayscale_to_rgb, tuple(p.mean), tuple(p.std), p.resize)
         return cls(model, pre, dict(d.get("training") or {}))
 
@@ -123,6 +130,18 @@ class ModelSchema(_Section):
     num_features: PositiveInt | None = None
     kept_bins: list[Annotated[int, Field(ge=0)]] | None = None
     ori_rank: PositiveInt | None = None
+    hidden_channels: list[PositiveInt] | None = None
+
+    @model_validator(mode="after")
+    def _hidden_fit(self) -> ModelSchema:
+        if self.hidden_channels is not None:
+            default = default_hidden_channels(self.width_mult)
+            if len(self.hidden_channels) != len(default) or self.hidden_channels[0] != default[0]:
+                raise ValueError(
+                    f"hidden_channels: {len(default)} widths expected (block 1 first, {default[0]}), got "
+                    f"{len(self.hidden_channels)}"
+                )
+        return self
 
     @model_validator(mode="after")
     def _kept_bins_fit(self) -> ModelSchema:
@@ -237,7 +256,8 @@ def checkpoint_dict(model: MobileURSONet, meta: CheckpointMeta) -> dict[str, Any
     """The saved structure: only tensors, numbers, strings, lists and dicts (loadable with weights_only=True)."""
     meta.model = model.config
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    return {"format": FORMAT, "format_version": FORMAT_VERSION, "meta": meta.to_dict(), "state_dict": state}
+    version = FORMAT_VERSION if meta.model.hidden_channels is None else FORMAT_VERSION_HIDDEN
+    return {"format": FORMAT, "format_version": version, "meta": meta.to_dict(), "state_dict": state}
 
 
 def save_checkpoint(model: MobileURSONet, meta: CheckpointMeta, path: Path | str) -> None:
@@ -256,16 +276,27 @@ def _infer_config(state: dict[str, torch.Tensor], path: Path) -> ModelConfig:
         rank, w = int(state["ori.1.weight"].shape[0]), last
     feat = int(pw.shape[1])
     num_features = None if feat == 1280 else feat
+    hidden = _infer_hidden(state)
     k = int(w.shape[0])
     if k == 4:
-        return ModelConfig(bins=None, num_features=num_features, ori_rank=rank)
+        return ModelConfig(bins=None, num_features=num_features, ori_rank=rank, hidden_channels=hidden)
     n = round(k ** (1 / 3))
     if n**3 != k:
         raise UserError(
             f"{path}: orientation head has {k} outputs, which is neither 4 nor bins^3 (a pruned head's kept bins "
             "are only known from a murso-edge checkpoint)"
         )
-    return ModelConfig(bins=n, num_features=num_features, ori_rank=rank)
+    return ModelConfig(bins=n, num_features=num_features, ori_rank=rank, hidden_channels=hidden)
+
+
+def _infer_hidden(state: dict[str, torch.Tensor]) -> tuple[int, ...] | None:
+    """Expansion widths from the expand convs' shapes (blocks 2..17), None where they are MobileNet-v2's own."""
+    default = default_hidden_channels()
+    widths = [default[0]]
+    for block in range(2, len(default) + 1):
+        w = state.get(f"features.{block}.conv.0.0.weight")
+        widths.append(int(w.shape[0]) if w is not None and w.ndim == 4 else default[block - 1])
+    return None if tuple(widths) == default else tuple(widths)
 
 
 def _state_dict(obj: dict[str, Any], path: Path) -> dict[str, torch.Tensor]:

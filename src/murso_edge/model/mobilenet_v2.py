@@ -47,9 +47,10 @@ class ConvBNReLU(nn.Sequential):
 class InvertedResidual(nn.Module):
     """Expand (1x1) -> depthwise 3x3 -> project (1x1, linear), with a skip when shapes allow."""
 
-    def __init__(self, in_ch: int, out_ch: int, stride: int, expand_ratio: int) -> None:
+    def __init__(self, in_ch: int, out_ch: int, stride: int, expand_ratio: int, hidden: int | None = None) -> None:
         super().__init__()
-        hidden = int(round(in_ch * expand_ratio))
+        # ``hidden``: the expansion width after channel pruning (None: in_ch * expand_ratio, as torchvision)
+        hidden = int(round(in_ch * expand_ratio)) if hidden is None else hidden
         self.use_res_connect = stride == 1 and in_ch == out_ch
         layers: list[nn.Module] = []
         if expand_ratio != 1:
@@ -68,19 +69,39 @@ class InvertedResidual(nn.Module):
         return self.conv(x)
 
 
-def build_features(width_mult: float = 1.0, last_channels: int | None = None) -> tuple[nn.Sequential, int]:
+def default_hidden_channels(width_mult: float = 1.0) -> tuple[int, ...]:
+    """The expansion width of each of the 17 inverted residual blocks (``features.1`` .. ``features.17``)."""
+    widths, in_ch = [], _make_divisible(32 * width_mult)
+    for t, c, n, _ in INVERTED_RESIDUAL_SETTING:
+        for _ in range(n):
+            widths.append(int(round(in_ch * t)))
+            in_ch = _make_divisible(c * width_mult)
+    return tuple(widths)
+
+
+def build_features(
+    width_mult: float = 1.0, last_channels: int | None = None, hidden_channels: tuple[int, ...] | None = None
+) -> tuple[nn.Sequential, int]:
     """Return torchvision's ``features`` Sequential (19 entries) and its output channel count.
 
     ``last_channels`` overrides the width of the final 1x1 convolution (1280 at width 1.0): a model whose head
-    inputs were pruned keeps only that many channels there.
+    inputs were pruned keeps only that many channels there. ``hidden_channels`` (17 widths, block 1 first)
+    overrides the blocks' expansion widths: a model whose backbone was channel-pruned (``prune_channels``).
     """
+    default = default_hidden_channels(width_mult)
+    hidden = default if hidden_channels is None else tuple(hidden_channels)
+    if len(hidden) != len(default) or hidden[0] != default[0] or min(hidden) < 1:
+        raise ValueError(
+            f"hidden_channels: {len(default)} positive widths expected, the first (block 1, no expansion) "
+            f"{default[0]}; got {list(hidden)}"
+        )
     in_ch = _make_divisible(32 * width_mult)
     last = last_channels or _make_divisible(LAST_CHANNELS * max(1.0, width_mult))
     layers: list[nn.Module] = [ConvBNReLU(3, in_ch, stride=2)]
     for t, c, n, s in INVERTED_RESIDUAL_SETTING:
         out_ch = _make_divisible(c * width_mult)
         for i in range(n):
-            layers.append(InvertedResidual(in_ch, out_ch, s if i == 0 else 1, t))
+            layers.append(InvertedResidual(in_ch, out_ch, s if i == 0 else 1, t, hidden[len(layers) - 1]))
             in_ch = out_ch
     layers.append(ConvBNReLU(in_ch, last, kernel=1))
     features = nn.Sequential(*layers)

@@ -37,10 +37,15 @@ class ModelConfig:
     num_features: int | None = None
     kept_bins: tuple[int, ...] | None = None
     ori_rank: int | None = None
+    # ``hidden_channels``: the 17 inverted residual blocks' expansion widths after backbone channel pruning
+    # (``prune_channels``; None: MobileNet-v2's own, 32, 96, 144, ... 960).
+    hidden_channels: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.kept_bins is not None:
             object.__setattr__(self, "kept_bins", tuple(int(i) for i in self.kept_bins))
+        if self.hidden_channels is not None:
+            object.__setattr__(self, "hidden_channels", tuple(int(i) for i in self.hidden_channels))
 
     @property
     def ori_outputs(self) -> int:
@@ -54,7 +59,12 @@ class ModelConfig:
 
     @property
     def pruned(self) -> bool:
-        return self.num_features is not None or self.kept_bins is not None or self.ori_rank is not None
+        return (
+            self.num_features is not None
+            or self.kept_bins is not None
+            or self.ori_rank is not None
+            or self.hidden_channels is not None
+        )
 
 
 # The paper's variants (Table "Effect of the number of bins"), as data.
@@ -85,12 +95,15 @@ class MobileURSONet(nn.Module):
         num_features: int | None = None,
         kept_bins: tuple[int, ...] | None = None,
         ori_rank: int | None = None,
+        hidden_channels: tuple[int, ...] | None = None,
     ) -> None:
         super().__init__()
-        self.config = ModelConfig(bins, width_mult, dropout, position_encoding, num_features, kept_bins, ori_rank)
+        self.config = ModelConfig(
+            bins, width_mult, dropout, position_encoding, num_features, kept_bins, ori_rank, hidden_channels
+        )
         if kept_bins is not None and bins is None:
             raise ValueError("kept_bins needs a soft-classification model (bins)")
-        self.features, n_feat = build_features(width_mult, num_features)
+        self.features, n_feat = build_features(width_mult, num_features, self.config.hidden_channels)
         self.num_features = n_feat
         self.pos = nn.Sequential(nn.Linear(n_feat, 3))
         k = self.config.ori_outputs
@@ -112,6 +125,7 @@ class MobileURSONet(nn.Module):
             num_features=cfg.num_features,
             kept_bins=cfg.kept_bins,
             ori_rank=cfg.ori_rank,
+            hidden_channels=cfg.hidden_channels,
         )
 
     def set_config(self, cfg: ModelConfig) -> None:

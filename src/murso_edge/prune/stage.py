@@ -23,6 +23,13 @@ from murso_edge.model.ursonet import MobileURSONet, count_parameters
 from murso_edge.pipeline.base import ModelShape, SettingError, StageContext, StageOutcome, StageSettings
 from murso_edge.pipeline.registry import register_stage
 from murso_edge.prune.bins import bin_mass, keep_outputs, redundant_outputs, select_outputs
+from murso_edge.prune.channels import (
+    ChannelImportance,
+    channel_importance,
+    expanding_blocks,
+    hidden_activations,
+    prune_hidden,
+)
 from murso_edge.prune.features import Compensation, prune_features
 from murso_edge.prune.head import FeatureStats, ori_logits, pooled_features
 from murso_edge.prune.importance import DATA_FREE, FeatureImportance, feature_importance
@@ -157,6 +164,46 @@ class LowRankSettings(StageSettings):
         return shape.but(rank=r)
 
 
+# blocks 2..17 of MobileNet-v2 have an expansion conv; features.1 does not (t = 1)
+_EXPANDING = tuple(range(2, 18))
+
+
+class PruneChannelsSettings(StageSettings):
+    """Keep the fraction ``keep`` of the expansion (hidden) channels of the inverted residual ``blocks``
+    (``features.<i>``, 2..17), rounded up to a multiple of ``multiple_of``, ranked by ``importance``;
+    ``compensate: mean`` folds the deleted channels' mean contribution into the block's last BatchNorm. The
+    block's input and output widths stay, so residual additions are untouched. Meant to be followed by a
+    ``finetune`` stage (the backbone's features change)."""
+
+    kind: Literal["prune_channels"] = "prune_channels"
+    blocks: list[int] = Field(min_length=1)
+    keep: float = Field(gt=0, lt=1)
+    multiple_of: int = Field(8, ge=1)
+    importance: ChannelImportance = "activation"
+    compensate: Literal["none", "mean"] = "mean"
+    batch_size: int = Field(32, ge=1)
+
+    @model_validator(mode="after")
+    def _blocks_exist(self) -> PruneChannelsSettings:
+        bad = [b for b in self.blocks if b not in _EXPANDING]
+        if bad:
+            raise ValueError(
+                f"blocks: {bad} are not inverted residual blocks with an expansion conv (features.2 .. features.17; "
+                "features.1 has none)"
+            )
+        if len(set(self.blocks)) != len(self.blocks):
+            raise ValueError(f"blocks: {self.blocks} names a block twice")
+        return self
+
+    def uses_calibration(self) -> bool:
+        return self.importance == "activation" or self.compensate == "mean"
+
+    def kept(self, width: int) -> int:
+        """How many of ``width`` hidden channels a block keeps: at least one multiple, never all."""
+        n = math.ceil(self.keep * width / self.multiple_of) * self.multiple_of
+        return max(1, min(n, width - 1))
+
+
 def max_rank(f: int, k: int, rank: int | None) -> int:
     """The highest rank a factorisation of a Linear(F, K) head (already of rank ``rank``) can have."""
     return min(f, k) if rank is None else min(f, k, rank)
@@ -253,6 +300,28 @@ def run_low_rank(cfg: LowRankSettings, model: MobileURSONet, ctx: StageContext) 
     return StageOutcome(model=pruned, details=details)
 
 
+def run_prune_channels(cfg: PruneChannelsSettings, model: MobileURSONet, ctx: StageContext) -> StageOutcome:
+    """Delete the least important hidden channels of each named block (model in -> smaller dense model out)."""
+    present = set(expanding_blocks(model))
+    missing = [b for b in cfg.blocks if b not in present]
+    if missing:  # a width multiplier other than 1 still has blocks 2..17; this is for a foreign model
+        raise UserError(f"field 'blocks': {missing} are not expanding blocks of this model")
+    mean_act = None
+    if cfg.uses_calibration():
+        batches = (torch.from_numpy(x) for x in ctx.calibration_arrays(cfg.batch_size, "prune_channels"))
+        mean_act = hidden_activations(model, batches, cfg.blocks)
+    keep: dict[int, np.ndarray] = {}
+    widths: dict[str, list[int]] = {}
+    for b in cfg.blocks:
+        width = model.features[b].conv[2].in_channels
+        n = cfg.kept(width)
+        score = channel_importance(model, b, cfg.importance, None if mean_act is None else mean_act[b])
+        keep[b] = np.sort(np.argsort(-score, kind="stable")[:n])
+        widths[f"features.{b}"] = [width, n]
+    pruned = prune_hidden(model, keep, mean_act if cfg.compensate == "mean" else None)
+    return StageOutcome(model=pruned, details=_sizes(model, pruned) | {"hidden_before_after": widths})
+
+
 StageFn = Callable[[Any, MobileURSONet, StageContext], StageOutcome]
 # kind -> (settings class, run function), for direct use (tests, benchmarks); the recipe reads the registry
 STAGES: dict[str, tuple[type[StageSettings], StageFn]] = {
@@ -261,5 +330,6 @@ STAGES: dict[str, tuple[type[StageSettings], StageFn]] = {
         register_stage(PruneBinsSettings, run_prune_bins),
         register_stage(PruneFeaturesSettings, run_prune_features),
         register_stage(LowRankSettings, run_low_rank),
+        register_stage(PruneChannelsSettings, run_prune_channels),
     )
 }

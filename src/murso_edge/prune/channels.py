@@ -1,0 +1,151 @@
+"""Delete expansion channels of the backbone's inverted residual blocks (``prune_channels``).
+
+A block is expand 1x1 conv -> BN -> ReLU6 -> depthwise 3x3 -> BN -> ReLU6 -> project 1x1 conv -> BN (+ skip).
+Hidden channel ``j`` is output filter ``j`` of the expand conv, channel ``j`` of both BatchNorms, depthwise filter
+``j`` and input column ``j`` of the project conv; deleting it leaves the block's input and output widths, hence
+the residual additions, untouched, so each block is pruned on its own. Blocks 15-17 (hidden width 960) hold 1.1 M
+of the 8-bin model's 2.85 M weights: below 8 bits these are what the 1 MB budget has to pay for
+(docs/mixed-precision.md). The coupling is found by torch-pruning's DependencyGraph on the model itself and checked
+to be exactly those five layers before anything is cut, as ``prune/features.py`` does for the head inputs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import replace
+from typing import Literal
+
+import numpy as np
+import torch
+import torch_pruning as tp
+from torch import nn
+
+from murso_edge.model.mobilenet_v2 import InvertedResidual
+from murso_edge.model.ursonet import MobileURSONet
+from murso_edge.prune.head import clone_model
+
+ChannelImportance = Literal["activation", "l2"]
+_TRACE_INPUT = (1, 3, 64, 64)
+
+
+def expanding_blocks(model: MobileURSONet) -> list[int]:
+    """Indices into ``model.features`` of the blocks with an expansion conv (2..17): the ones that can be pruned."""
+    return [i for i, m in enumerate(model.features) if isinstance(m, InvertedResidual) and len(m.conv) == 4]
+
+
+def block_layers(block: InvertedResidual) -> list[nn.Module]:
+    """expand conv, its BN, depthwise conv, its BN, project conv: the layers a hidden channel lives in."""
+    return [block.conv[0][0], block.conv[0][1], block.conv[1][0], block.conv[1][1], block.conv[2]]
+
+
+def hidden_group(model: MobileURSONet, block: int, remove: list[int], *, scoring: bool = False) -> tp.dependency.Group:
+    """torch-pruning's group for deleting hidden channels ``remove`` of ``features[block]``, verified (``scoring``:
+    a group of every channel, for an importance, which is never pruned)."""
+    with torch.enable_grad():  # the dependency graph is traced through autograd
+        dg = tp.DependencyGraph().build_dependency(model, example_inputs=torch.zeros(_TRACE_INPUT), verbose=False)
+    layers = block_layers(model.features[block])
+    group = dg.get_pruning_group(layers[0], tp.prune_conv_out_channels, idxs=remove)
+    touched = {id(item.dep.target.module) for item in group if _has_weights(item.dep.target.module)}
+    if touched != {id(m) for m in layers}:
+        names = sorted(n for n, m in model.named_modules() if id(m) in touched)
+        raise RuntimeError(f"unexpected coupling of block {block}'s hidden channels: {names}")
+    if not scoring and not dg.check_pruning_group(group):
+        raise ValueError(f"block {block}: would delete every hidden channel")
+    return group
+
+
+def _has_weights(obj: object) -> bool:
+    return isinstance(obj, nn.Module) and any(True for _ in obj.parameters(recurse=False))
+
+
+@torch.no_grad()
+def hidden_activations(
+    model: MobileURSONet, batches: Iterable[torch.Tensor], blocks: list[int]
+) -> dict[int, torch.Tensor]:
+    """Per block, the mean over images and pixels of each hidden channel after the depthwise ReLU6 (what the
+    project conv reads), float64: the activation importance and the mean compensation both use it."""
+    sums: dict[int, torch.Tensor] = {}
+    count = {b: 0 for b in blocks}
+    hooks = []
+    for b in blocks:
+
+        def hook(_m: nn.Module, _i: object, out: torch.Tensor, b: int = b) -> None:
+            s = out.double().sum(dim=(0, 2, 3))
+            sums[b] = s if b not in sums else sums[b] + s
+            count[b] += out.shape[0] * out.shape[2] * out.shape[3]
+
+        hooks.append(model.features[b].conv[1].register_forward_hook(hook))
+    was = model.training
+    model.eval()
+    try:
+        for x in batches:
+            model(x)
+    finally:
+        for h in hooks:
+            h.remove()
+        model.train(was)
+    if not count or min(count.values()) == 0:
+        raise ValueError("no calibration images reached the blocks")
+    return {b: sums[b] / count[b] for b in blocks}
+
+
+def channel_importance(
+    model: MobileURSONet, block: int, importance: ChannelImportance, mean_act: torch.Tensor | None
+) -> np.ndarray:
+    """A score per hidden channel of ``features[block]`` (higher = keep).
+
+    ``activation``: mean activation x L2 norm of the project conv's column, the size of what the channel adds to
+    the block's output on the calibration images (ReLU6 makes it non-negative, so the mean is its typical size).
+    ``l2``: torch-pruning's group magnitude (L2 over every weight of the group, each layer's norms normalised),
+    data-free."""
+    proj = model.features[block].conv[2].weight.detach().double()  # (out, hidden, 1, 1)
+    if importance == "activation":
+        if mean_act is None:
+            raise ValueError("importance 'activation' needs calibration images")
+        return (mean_act * proj.flatten(1).norm(dim=0)).numpy()
+    n = proj.shape[1]
+    group = hidden_group(model, block, list(range(n)), scoring=True)
+    score = tp.importance.GroupMagnitudeImportance(p=2)(group)
+    return score.detach().double().numpy()
+
+
+@torch.no_grad()
+def compensate_mean(model: MobileURSONet, block: int, remove: list[int], mean_act: torch.Tensor) -> None:
+    """Fold what the deleted channels added on average into the project BN's running mean (exact for a constant
+    channel in eval mode: BN(y - c) with c the deleted columns' mean contribution)."""
+    proj, bn = model.features[block].conv[2], model.features[block].conv[3]
+    r = torch.as_tensor(remove)
+    contrib = proj.weight.detach().double()[:, r, 0, 0] @ mean_act[r]
+    bn.running_mean -= contrib.to(bn.running_mean.dtype)
+
+
+def prune_hidden(
+    model: MobileURSONet,
+    keep: dict[int, np.ndarray],
+    mean_act: dict[int, torch.Tensor] | None = None,
+) -> MobileURSONet:
+    """A copy of ``model`` keeping, in each block ``b`` of ``keep``, only the hidden channels ``keep[b]``.
+
+    With ``mean_act`` (``hidden_activations`` on calibration images) the deleted channels' mean contribution is
+    folded into the project BatchNorm (``compensate_mean``)."""
+    m = clone_model(model)
+    hidden = list(m.config.hidden_channels or _widths(m))
+    for b, kept in sorted(keep.items()):
+        n = m.features[b].conv[2].in_channels
+        kept = np.unique(np.asarray(kept, dtype=np.int64))
+        if kept.size == 0 or kept[0] < 0 or kept[-1] >= n:
+            raise ValueError(f"block {b}: kept channels must be non-empty positions in [0, {n})")
+        remove = [int(i) for i in np.setdiff1d(np.arange(n), kept)]
+        if not remove:
+            continue
+        if mean_act is not None:
+            compensate_mean(m, b, remove, mean_act[b])
+        hidden_group(m, b, remove).prune()
+        hidden[b - 1] = int(kept.size)
+    m.set_config(replace(m.config, hidden_channels=tuple(hidden)))
+    return m
+
+
+def _widths(model: MobileURSONet) -> tuple[int, ...]:
+    blocks = [m for m in model.features if isinstance(m, InvertedResidual)]
+    return tuple(b.conv[-2].in_channels for b in blocks)
