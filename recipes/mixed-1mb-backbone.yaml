@@ -22,11 +22,11 @@ stages:
     blocks: [12, 13, 14, 15, 16, 17]
     keep: 0.5                         # 576 -> 288, 960 -> 480 expansion channels
     importance: activation
-    compensate: mean
+    compensate: regression            # least squares from the kept channels: +17.4 % before fine-tuning, mean +161 %
   - kind: finetune
-    images: 24000
+    images: 32000
     batch_size: 32
-    optim: {name: adamw, lr: 2.0e-4, schedule: cosine, warmup_images: 1000, grad_clip: 5.0}
+    optim: {name: adamw, lr: 1.0e-4, schedule: cosine, warmup_images: 1000, grad_clip: 5.0}
     data: {train_seed: 21}            # not the QAT's images (seed 20)
     distill: {temperature: 1.0, ori_weight: 1.0, pos_weight: 1.0, pos_loss: l1, label_weight: 1.0}
   - kind: mixed_precision
@@ -34,7 +34,7 @@ stages:
     param_bytes: 1000000
     max_esa_rel: 0.03                 # checked on the validation images after QAT: details.accuracy_control.met
     scheme: {weights: per_channel, activations: int8}
-    sensitivity: {n: 64}              # of the pruned, fine-tuned model, validation split, seed 1
+    sensitivity: {n: 256}             # of the pruned, fine-tuned model, validation split, seed 1
     calibration_images: 128
     images: 16000
     batch_size: 16

@@ -17,7 +17,7 @@ from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing, load_chec
 from murso_edge.model.mobilenet_v2 import default_hidden_channels
 from murso_edge.model.ursonet import MobileURSONet, count_parameters
 from murso_edge.pipeline.base import StageContext
-from murso_edge.prune.channels import channel_importance, hidden_activations, prune_hidden
+from murso_edge.prune.channels import channel_importance, hidden_stats, prune_hidden
 from murso_edge.prune.stage import STAGES, PruneChannelsSettings
 
 W, H = 64, 40
@@ -97,10 +97,10 @@ def test_mean_compensation_keeps_the_block_outputs_mean_on_its_images():
     running mean leaves the mean over the calibration images and pixels of the block's output where it was."""
     m = _model()
     x = _images(8)
-    act = hidden_activations(m, [x], [14])
+    stats = hidden_stats(m, [x], [14])
     keep = {14: np.arange(0, 576, 2)}
     outs = {}
-    for name, model in (("full", m), ("comp", prune_hidden(m, keep, act)), ("none", prune_hidden(m, keep))):
+    for name, model in (("full", m), ("comp", prune_hidden(m, keep, stats, "mean")), ("none", prune_hidden(m, keep))):
         with torch.no_grad():
             y = model.features[:14](x)
             outs[name] = model.features[14].conv(y).double().mean(dim=(0, 2, 3))
@@ -108,16 +108,57 @@ def test_mean_compensation_keeps_the_block_outputs_mean_on_its_images():
     assert (outs["none"] - outs["full"]).abs().max() > 100 * (outs["comp"] - outs["full"]).abs().max()
 
 
+def _block_outputs(model: MobileURSONet, block: int, x: torch.Tensor) -> torch.Tensor:
+    with torch.no_grad():
+        return model.features[block].conv(model.features[:block](x)).double()
+
+
+def test_regression_compensation_beats_mean_beats_none_on_its_calibration_images():
+    """Least squares from the kept channels is the optimum of the project conv's squared output error on the
+    calibration pixels (up to the ridge), so it must do better there than the mean, which beats nothing."""
+    m = _model()
+    x = _images(12)
+    stats = hidden_stats(m, [x[:6], x[6:]], [15])  # two batches: the statistics accumulate
+    keep = {15: np.arange(0, 960, 3)}
+    full = _block_outputs(m, 15, x)
+    err = {how: float(((_block_outputs(prune_hidden(m, keep, stats, how), 15, x) - full) ** 2).mean())
+           for how in ("none", "mean", "regression")}  # fmt: skip
+    assert err["regression"] < 0.5 * err["mean"] < 0.5 * err["none"]
+
+
+def test_a_duplicated_channel_is_folded_into_its_twin_by_the_regression():
+    """Channel 7 made an exact copy of channel 3 (expand filter, both BatchNorms, depthwise filter): its activation
+    is channel 3's, so the regression moves its project column onto channel 3 (the ridge shrinks it by ~1 %), where
+    the mean compensation cannot."""
+    m = _model()
+    blk = m.features[16]
+    with torch.no_grad():
+        for layer in (blk.conv[0][0], blk.conv[1][0]):
+            layer.weight[7] = layer.weight[3]
+        for bn in (blk.conv[0][1], blk.conv[1][1]):
+            for t in (bn.weight, bn.bias, bn.running_mean, bn.running_var):
+                t[7] = t[3]
+    x = _images(12)
+    stats = hidden_stats(m, [x], [16])
+    keep = {16: np.r_[0:7, 8:960]}
+    full = _block_outputs(m, 16, x)
+    err = {how: float(((_block_outputs(prune_hidden(m, keep, stats, how), 16, x) - full) ** 2).mean())
+           for how in ("mean", "regression")}  # fmt: skip
+    assert err["regression"] < 0.01 * err["mean"]
+
+
 def test_activation_importance_is_mean_activation_times_project_column_norm():
     m = _model()
     x = _images(4)
-    act = hidden_activations(m, [x], [12])[12]
+    stats = hidden_stats(m, [x], [12])[12]
     with torch.no_grad():
         h = m.features[12].conv[:2](m.features[:12](x)).double()
-    assert torch.allclose(act, h.mean(dim=(0, 2, 3)))
-    score = channel_importance(m, 12, "activation", act)
+    pixels = h.permute(0, 2, 3, 1).reshape(-1, 576).numpy()
+    assert np.allclose(stats.mean.numpy(), pixels.mean(0))
+    assert np.allclose(stats.cov.numpy(), np.cov(pixels, rowvar=False, bias=True), atol=1e-10)
+    score = channel_importance(m, 12, "activation", stats)
     col = m.features[12].conv[2].weight.detach().double()[:, 5, 0, 0]
-    assert score[5] == pytest.approx(float(act[5] * col.norm()), rel=1e-12)
+    assert score[5] == pytest.approx(float(stats.mean[5] * col.norm()), rel=1e-12)
     l2 = channel_importance(m, 12, "l2", None)
     assert l2.shape == (576,) and np.all(l2 > 0)
 
@@ -169,11 +210,11 @@ def ctx(tmp_path_factory) -> StageContext:
     return StageContext(meta, 0, tmp_path_factory.mktemp("stage"), _model(), cal, 8, cal, "synthetic", no_eval, no_eval)
 
 
-@pytest.mark.parametrize("importance", ["activation", "l2"])
-def test_stage_keeps_the_rounded_fraction_and_leaves_its_input_alone(ctx, importance):
+@pytest.mark.parametrize(("importance", "how"), [("activation", "regression"), ("l2", "none"), ("activation", "mean")])
+def test_stage_keeps_the_rounded_fraction_and_leaves_its_input_alone(ctx, importance, how):
     settings_cls, run = STAGES["prune_channels"]
     cfg = settings_cls.model_validate(
-        {"kind": "prune_channels", "blocks": [4, 15], "keep": 0.3, "importance": importance}
+        {"kind": "prune_channels", "blocks": [4, 15], "keep": 0.3, "importance": importance, "compensate": how}
     )
     before = {k: v.clone() for k, v in ctx.baseline.state_dict().items()}
     out = run(cfg, ctx.baseline, ctx)

@@ -22,9 +22,10 @@ from torch import nn
 
 from murso_edge.model.mobilenet_v2 import InvertedResidual
 from murso_edge.model.ursonet import MobileURSONet
-from murso_edge.prune.head import clone_model
+from murso_edge.prune.head import FeatureStats, clone_model
 
 ChannelImportance = Literal["activation", "l2"]
+ChannelCompensation = Literal["none", "mean", "regression"]
 _TRACE_INPUT = (1, 3, 64, 64)
 
 
@@ -59,20 +60,20 @@ def _has_weights(obj: object) -> bool:
 
 
 @torch.no_grad()
-def hidden_activations(
-    model: MobileURSONet, batches: Iterable[torch.Tensor], blocks: list[int]
-) -> dict[int, torch.Tensor]:
-    """Per block, the mean over images and pixels of each hidden channel after the depthwise ReLU6 (what the
-    project conv reads), float64: the activation importance and the mean compensation both use it."""
+def hidden_stats(model: MobileURSONet, batches: Iterable[torch.Tensor], blocks: list[int]) -> dict[int, FeatureStats]:
+    """Per block, the mean and covariance (float64) of the hidden channels after the depthwise ReLU6 (what the
+    project conv reads), every pixel of every image a sample: the importance and the compensations use them."""
     sums: dict[int, torch.Tensor] = {}
+    outer: dict[int, torch.Tensor] = {}
     count = {b: 0 for b in blocks}
     hooks = []
     for b in blocks:
 
         def hook(_m: nn.Module, _i: object, out: torch.Tensor, b: int = b) -> None:
-            s = out.double().sum(dim=(0, 2, 3))
-            sums[b] = s if b not in sums else sums[b] + s
-            count[b] += out.shape[0] * out.shape[2] * out.shape[3]
+            h = out.double().permute(0, 2, 3, 1).reshape(-1, out.shape[1])
+            s, o = h.sum(0), h.T @ h
+            sums[b], outer[b] = (s, o) if b not in sums else (sums[b] + s, outer[b] + o)
+            count[b] += h.shape[0]
 
         hooks.append(model.features[b].conv[1].register_forward_hook(hook))
     was = model.training
@@ -86,11 +87,15 @@ def hidden_activations(
         model.train(was)
     if not count or min(count.values()) == 0:
         raise ValueError("no calibration images reached the blocks")
-    return {b: sums[b] / count[b] for b in blocks}
+    stats = {}
+    for b in blocks:
+        mu = sums[b] / count[b]
+        stats[b] = FeatureStats(mu, outer[b] / count[b] - torch.outer(mu, mu))
+    return stats
 
 
 def channel_importance(
-    model: MobileURSONet, block: int, importance: ChannelImportance, mean_act: torch.Tensor | None
+    model: MobileURSONet, block: int, importance: ChannelImportance, stats: FeatureStats | None
 ) -> np.ndarray:
     """A score per hidden channel of ``features[block]`` (higher = keep).
 
@@ -100,9 +105,9 @@ def channel_importance(
     data-free."""
     proj = model.features[block].conv[2].weight.detach().double()  # (out, hidden, 1, 1)
     if importance == "activation":
-        if mean_act is None:
+        if stats is None:
             raise ValueError("importance 'activation' needs calibration images")
-        return (mean_act * proj.flatten(1).norm(dim=0)).numpy()
+        return (stats.mean * proj.flatten(1).norm(dim=0)).numpy()
     n = proj.shape[1]
     group = hidden_group(model, block, list(range(n)), scoring=True)
     score = tp.importance.GroupMagnitudeImportance(p=2)(group)
@@ -110,24 +115,40 @@ def channel_importance(
 
 
 @torch.no_grad()
-def compensate_mean(model: MobileURSONet, block: int, remove: list[int], mean_act: torch.Tensor) -> None:
-    """Fold what the deleted channels added on average into the project BN's running mean (exact for a constant
-    channel in eval mode: BN(y - c) with c the deleted columns' mean contribution)."""
+def compensate(
+    model: MobileURSONet, block: int, keep: list[int], remove: list[int], stats: FeatureStats, how: ChannelCompensation
+) -> None:
+    """Fold what the deleted channels carried into the kept ones and the project BatchNorm.
+
+    The project conv is linear, y = W_K h_K + W_R h_R. ``mean`` replaces h_R by its calibration mean m_R (exact for
+    a constant channel); ``regression`` by its least-squares prediction A h_K + c from the kept channels (ridge,
+    every calibration pixel a sample; exact for a channel that is a linear combination of kept ones; ThiNet's and
+    He et al.'s 2017 reconstruction, in closed form). W_K += W_R A; the constant W_R c goes into the BatchNorm's
+    running mean (eval mode: BN(y + d) = BN'(y) with mean - d)."""
+    if how == "none":
+        return
     proj, bn = model.features[block].conv[2], model.features[block].conv[3]
-    r = torch.as_tensor(remove)
-    contrib = proj.weight.detach().double()[:, r, 0, 0] @ mean_act[r]
-    bn.running_mean -= contrib.to(bn.running_mean.dtype)
+    k, r = torch.as_tensor(keep), torch.as_tensor(remove)
+    w = proj.weight.detach().double()[:, :, 0, 0]
+    w_r = w[:, r]
+    if how == "regression":
+        a, c = stats.regression(keep, remove)
+        proj.weight[:, k, 0, 0] += (w_r @ a).to(proj.weight.dtype)
+    else:
+        c = stats.mean[r]
+    bn.running_mean -= (w_r @ c).to(bn.running_mean.dtype)
 
 
 def prune_hidden(
     model: MobileURSONet,
     keep: dict[int, np.ndarray],
-    mean_act: dict[int, torch.Tensor] | None = None,
+    stats: dict[int, FeatureStats] | None = None,
+    how: ChannelCompensation = "mean",
 ) -> MobileURSONet:
     """A copy of ``model`` keeping, in each block ``b`` of ``keep``, only the hidden channels ``keep[b]``.
 
-    With ``mean_act`` (``hidden_activations`` on calibration images) the deleted channels' mean contribution is
-    folded into the project BatchNorm (``compensate_mean``)."""
+    With ``stats`` (``hidden_stats`` on calibration images) the deleted channels are compensated ``how``
+    (:func:`compensate`)."""
     m = clone_model(model)
     hidden = list(m.config.hidden_channels or _widths(m))
     for b, kept in sorted(keep.items()):
@@ -138,8 +159,8 @@ def prune_hidden(
         remove = [int(i) for i in np.setdiff1d(np.arange(n), kept)]
         if not remove:
             continue
-        if mean_act is not None:
-            compensate_mean(m, b, remove, mean_act[b])
+        if stats is not None:
+            compensate(m, b, [int(i) for i in kept], remove, stats[b], how)
         hidden_group(m, b, remove).prune()
         hidden[b - 1] = int(kept.size)
     m.set_config(replace(m.config, hidden_channels=tuple(hidden)))

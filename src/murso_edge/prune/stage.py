@@ -24,10 +24,11 @@ from murso_edge.pipeline.base import ModelShape, SettingError, StageContext, Sta
 from murso_edge.pipeline.registry import register_stage
 from murso_edge.prune.bins import bin_mass, keep_outputs, redundant_outputs, select_outputs
 from murso_edge.prune.channels import (
+    ChannelCompensation,
     ChannelImportance,
     channel_importance,
     expanding_blocks,
-    hidden_activations,
+    hidden_stats,
     prune_hidden,
 )
 from murso_edge.prune.features import Compensation, prune_features
@@ -171,7 +172,8 @@ _EXPANDING = tuple(range(2, 18))
 class PruneChannelsSettings(StageSettings):
     """Keep the fraction ``keep`` of the expansion (hidden) channels of the inverted residual ``blocks``
     (``features.<i>``, 2..17), rounded up to a multiple of ``multiple_of``, ranked by ``importance``;
-    ``compensate: mean`` folds the deleted channels' mean contribution into the block's last BatchNorm. The
+    ``compensate: mean`` folds the deleted channels' mean contribution into the block's last BatchNorm,
+    ``regression`` also their least-squares prediction from the kept channels into the project conv. The
     block's input and output widths stay, so residual additions are untouched. Meant to be followed by a
     ``finetune`` stage (the backbone's features change)."""
 
@@ -180,7 +182,7 @@ class PruneChannelsSettings(StageSettings):
     keep: float = Field(gt=0, lt=1)
     multiple_of: int = Field(8, ge=1)
     importance: ChannelImportance = "activation"
-    compensate: Literal["none", "mean"] = "mean"
+    compensate: ChannelCompensation = "mean"
     batch_size: int = Field(32, ge=1)
 
     @model_validator(mode="after")
@@ -196,7 +198,7 @@ class PruneChannelsSettings(StageSettings):
         return self
 
     def uses_calibration(self) -> bool:
-        return self.importance == "activation" or self.compensate == "mean"
+        return self.importance == "activation" or self.compensate != "none"
 
     def kept(self, width: int) -> int:
         """How many of ``width`` hidden channels a block keeps: at least one multiple, never all."""
@@ -306,19 +308,19 @@ def run_prune_channels(cfg: PruneChannelsSettings, model: MobileURSONet, ctx: St
     missing = [b for b in cfg.blocks if b not in present]
     if missing:  # a width multiplier other than 1 still has blocks 2..17; this is for a foreign model
         raise UserError(f"field 'blocks': {missing} are not expanding blocks of this model")
-    mean_act = None
+    stats = None
     if cfg.uses_calibration():
         batches = (torch.from_numpy(x) for x in ctx.calibration_arrays(cfg.batch_size, "prune_channels"))
-        mean_act = hidden_activations(model, batches, cfg.blocks)
+        stats = hidden_stats(model, batches, cfg.blocks)
     keep: dict[int, np.ndarray] = {}
     widths: dict[str, list[int]] = {}
     for b in cfg.blocks:
         width = model.features[b].conv[2].in_channels
         n = cfg.kept(width)
-        score = channel_importance(model, b, cfg.importance, None if mean_act is None else mean_act[b])
+        score = channel_importance(model, b, cfg.importance, None if stats is None else stats[b])
         keep[b] = np.sort(np.argsort(-score, kind="stable")[:n])
         widths[f"features.{b}"] = [width, n]
-    pruned = prune_hidden(model, keep, mean_act if cfg.compensate == "mean" else None)
+    pruned = prune_hidden(model, keep, stats, cfg.compensate)
     return StageOutcome(model=pruned, details=_sizes(model, pruned) | {"hidden_before_after": widths})
 
 
