@@ -4,7 +4,8 @@
 # expansion channels of blocks 12-17 (which hold 1.4 M of the backbone's 1.8 M weights; the blocks' input and output
 # widths, so the residual additions, stay), then a distillation fine-tune to win back what the channels carried,
 # then the mixed-precision search and QAT on 1.65 M weights: every layer at 4 bits is 932,552 packed bytes.
-#   murso-edge quantize --recipe recipes/mixed-1mb-backbone.yaml       # ~80 min on 2 cores (docs/mixed-precision.md)
+#   murso-edge quantize --recipe recipes/mixed-1mb-backbone.yaml   # ~40 min on 2 idle cores: 919,864 packed B,
+#       +10.9 % on 8,000 test images (pruned float +10.5 %): the 3 % headline is not met (docs/mixed-precision.md)
 #   murso-edge gate --report out/mixed-1mb-backbone/report.json --target zu3eg --budget recipes/budgets/fpga-bram.yaml
 format_version: 2
 name: mixed-1mb-backbone
