@@ -1,11 +1,11 @@
 # Issue 26, the third headline recipe: prune the backbone too, so that the 1,000,000 packed bytes hold ~4-bit
 # weights instead of ~3-bit ones. mixed-1mb-pruned.yaml spends the budget on 2.17 M weights (3.1 bits on average:
 # +13.8 % on 8,000 test images). Here: the redundant bins, a whitened rank-128 orientation head, and half the
-# expansion channels of blocks 12-17 (which hold 1.4 M of the backbone's 1.8 M weights; the blocks' input and output
+# expansion channels of blocks 12-16 (which hold 1.4 M of the backbone's 1.8 M weights; the blocks' input and output
 # widths, so the residual additions, stay), then a distillation fine-tune to win back what the channels carried,
 # then the mixed-precision search and QAT on 1.65 M weights: every layer at 4 bits is 932,552 packed bytes.
-#   murso-edge quantize --recipe recipes/mixed-1mb-backbone.yaml   # ~40 min on 2 idle cores: 919,864 packed B,
-#       +10.9 % on 8,000 test images (pruned float +10.5 %): the 3 % headline is not met (docs/mixed-precision.md)
+#   murso-edge quantize --recipe recipes/mixed-1mb-backbone.yaml   # ~42 min on 2 idle cores: 993,188 packed B,
+#       +6.4 % on 8,000 test images (pruned float +5.1 %): the 3 % headline is not met (docs/mixed-precision.md)
 #   murso-edge gate --report out/mixed-1mb-backbone/report.json --target zu3eg --budget recipes/budgets/fpga-bram.yaml
 format_version: 2
 name: mixed-1mb-backbone
@@ -20,7 +20,7 @@ stages:
     rank: 128
     whiten: true
   - kind: prune_channels
-    blocks: [12, 13, 14, 15, 16, 17]
+    blocks: [12, 13, 14, 15, 16]      # 17 (160 -> 320, no residual) is the costly one: kept whole
     keep: 0.5                         # 576 -> 288, 960 -> 480 expansion channels
     importance: activation
     compensate: regression            # least squares from the kept channels: +17.4 % before fine-tuning, mean +161 %
