@@ -71,6 +71,11 @@ class QatSettings(FitSettings, StageSettings):
                 "so there are no BatchNorm statistics to freeze"
             )
         check_end_state(self)
+        if self.distill is not None and self.distill.feature_weight:
+            raise ValueError(
+                "distill.feature_weight: qat trains an exported graph, which has no backbone module to read "
+                "features from; distil the outputs (ori_weight, pos_weight) instead"
+            )
         f = self.freeze_observers_after_images
         if f is not None and f > self.images:
             raise ValueError(after_the_end("freeze_observers_after_images", f, self.images))

@@ -24,7 +24,13 @@ from murso_edge.distributed import rank_shard, world
 from murso_edge.errors import UserError
 from murso_edge.model.ursonet import ModelConfig
 from murso_edge.progress import Progress
-from murso_edge.train.losses import DistillSettings, distill_loss, orientation_loss_bins, position_loss
+from murso_edge.train.losses import (
+    DistillSettings,
+    distill_loss,
+    feature_loss,
+    orientation_loss_bins,
+    position_loss,
+)
 
 
 class Callback(Protocol):
@@ -196,8 +202,11 @@ def fit(
     )
     bins = head.orientation_bins()
     h_bins = torch.from_numpy(bins.quaternions).float().to(device) if bins is not None else None
+    taps = None
     if teacher is not None:
         teacher.model.eval()
+        if teacher.settings.feature_weight:
+            taps = (PooledFeatures(model), PooledFeatures(teacher.model))
     run_loss = {"ori": 0.0, "pos": 0.0, "distill": 0.0, "n": 0}
     t0, wall0 = time.time(), state.wall_s
     bar = Progress(run.progress, stop_at, initial=start, disable=rank != 0)
@@ -221,6 +230,10 @@ def fit(
             l_dist = distill_loss(
                 teacher.settings, (pos_out, ori_out), t_out, head, teacher.config, h_bins, weights=weights
             )
+            if taps is not None:
+                l_dist = l_dist + teacher.settings.feature_weight * feature_loss(
+                    taps[0].value, taps[1].value, weights=weights
+                )
             loss = teacher.settings.label_weight * loss + l_dist
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -249,7 +262,30 @@ def fit(
         if hooks.checkpoint is not None and (crossed(before, seen, hooks.checkpoint_every) or seen >= stop_at):
             hooks.checkpoint(state)
     bar.close()
+    for tap in taps or ():
+        tap.close()
     return state
+
+
+class PooledFeatures:
+    """The globally pooled output of a model's ``features`` module (both heads' input), kept by a forward hook
+    during the model's forward pass: distillation of features without a second forward through the backbone."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        backbone = getattr(model, "features", None)
+        if not isinstance(backbone, torch.nn.Module):
+            raise UserError(
+                "field 'distill.feature_weight': the model has no backbone module 'features' to read its features "
+                "from (a QAT graph is one); set it to 0"
+            )
+        self.value: torch.Tensor | None = None
+        self._handle = backbone.register_forward_hook(self._keep)
+
+    def _keep(self, module: torch.nn.Module, inputs: Any, output: torch.Tensor) -> None:
+        self.value = torch.flatten(torch.nn.functional.adaptive_avg_pool2d(output, 1), 1)
+
+    def close(self) -> None:
+        self._handle.remove()
 
 
 def _group_weights(teacher: Teacher, batch: Sequence[torch.Tensor]) -> torch.Tensor | None:

@@ -178,6 +178,13 @@ def finetune_model(
             "field 'distill.margin_weight': the model's orientation head is a regression (no bins); the margin "
             "term compares orientation modes over bins"
         )
+    if settings.distill is not None and settings.distill.feature_weight and teacher is not None:
+        widths = (getattr(model, "num_features", None), getattr(teacher, "num_features", None))
+        if None not in widths and widths[0] != widths[1]:
+            raise UserError(
+                f"field 'distill.feature_weight': the model has {widths[0]} backbone features and its teacher "
+                f"{widths[1]} (features were pruned); feature distillation compares them one to one, set it to 0"
+            )
     if device != "cpu":
         model.to(device)  # before the optimiser is built, so it holds the device's parameters
         teacher = copy.deepcopy(teacher).to(device) if teacher is not None else None  # the baseline stays put

@@ -74,6 +74,10 @@ class DistillSettings(BaseModel):
     # keep the teacher's choice between two near-equal orientation modes (:func:`mode_margin_loss`); 0: off
     margin_weight: float = Field(0.0, ge=0)
     margin_keep: float = Field(0.5, ge=0, le=1)
+    # match the student's pooled backbone features (both heads' input) to the teacher's (:func:`feature_loss`); 0:
+    # off. The head outputs alone carry a few hundred numbers per image; the 1280 features tell a pruned backbone
+    # what each of its channels should carry, which is what pruning took away.
+    feature_weight: float = Field(0.0, ge=0)
 
 
 def distill_loss(
@@ -122,6 +126,21 @@ def distill_loss(
         d = s_pos - t_pos
         loss = loss + settings.pos_weight * reduce((d.abs() if settings.pos_loss == "l1" else d * d).mean(dim=1))
     return loss
+
+
+def feature_loss(s_feat: torch.Tensor, t_feat: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Squared distance of the student's (B, F) features to the teacher's, relative to the teacher's squared norm
+    (per image), so the term is scale-free: 0 for equal features, 1 for zero ones. ``weights`` as in
+    :func:`distill_loss`."""
+    if s_feat.shape != t_feat.shape:
+        raise ValueError(
+            f"feature distillation needs the teacher's feature width: student {tuple(s_feat.shape)}, "
+            f"teacher {tuple(t_feat.shape)}"
+        )
+    per_image = ((s_feat.float() - t_feat.float()) ** 2).sum(dim=1) / (t_feat.float() ** 2).sum(dim=1).clamp_min(
+        torch.finfo(torch.float32).tiny
+    )
+    return (per_image * weights).mean() if weights is not None else per_image.mean()
 
 
 def _mean_outer(logits: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
