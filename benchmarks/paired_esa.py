@@ -4,6 +4,8 @@ Used for recipes/int8-armv7.yaml (symmetric int8 activations, what ncnn carries)
 (onnxruntime's asymmetric uint8 default), both run by onnxruntime as the quantize report scores them:
 
     nice python benchmarks/paired_esa.py out/int8/model_int8.onnx out/int8-armv7/model_int8.onnx 2000
+
+A fourth argument picks another split (``val`` to compare fine-tuning variants without touching the test images).
 """
 
 from __future__ import annotations
@@ -20,8 +22,9 @@ from murso_edge.runtime.ort import OrtPosePredictor
 
 def main() -> None:
     a, b, n = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
+    split = sys.argv[4] if len(sys.argv) > 4 else "test"
     pa, pb = OrtPosePredictor(a, threads=1), OrtPosePredictor(b, threads=1)
-    data = open_dataset("synthetic", "test", pa.meta, n)
+    data = open_dataset("synthetic", split, pa.meta, n)
     ra, _ = evaluate_predictor(pa, data, pa.meta.preprocessing, 50)
     rb, _ = evaluate_predictor(pb, data, pb.meta.preprocessing, 50)
     sa, sb = ra["per_image"]["score"], rb["per_image"]["score"]

@@ -20,8 +20,7 @@ from murso_edge.data.sources import open_dataset
 from murso_edge.evaluate import predict_dataset, score_predictions, torch_predictor
 from murso_edge.model.checkpoint import load_checkpoint
 from murso_edge.model.ursonet import count_parameters
-from murso_edge.prune.channels import channel_importance, hidden_stats, prune_hidden
-from murso_edge.prune.stage import PruneChannelsSettings
+from murso_edge.prune.stage import PruneChannelsSettings, select_and_prune_channels
 
 
 def _scores(model, data, pre) -> np.ndarray:
@@ -45,13 +44,7 @@ def main() -> None:
             importance=parts[2] if len(parts) > 2 else "activation",
             compensate=parts[3] if len(parts) > 3 else "mean",
         )
-        act = hidden_stats(model, x, blocks)
-        keep = {}
-        for b in blocks:
-            width = model.features[b].conv[2].in_channels
-            score = channel_importance(model, b, cfg.importance, act[b])
-            keep[b] = np.sort(np.argsort(-score, kind="stable")[: cfg.kept(width)])
-        pruned = prune_hidden(model, keep, act, cfg.compensate)
+        pruned, _ = select_and_prune_channels(cfg, model, x if cfg.uses_calibration() else None)
         s = _scores(pruned, val, meta.preprocessing)
         d = s - base
         se = float(d.std(ddof=1) / np.sqrt(len(d)) / base.mean())

@@ -20,13 +20,13 @@ import torch
 import torch_pruning as tp
 from torch import nn
 
-from murso_edge.model.mobilenet_v2 import InvertedResidual
+from murso_edge.model.mobilenet_v2 import InvertedResidual, default_hidden_channels
 from murso_edge.model.ursonet import MobileURSONet
+from murso_edge.prune.groups import verified_group
 from murso_edge.prune.head import FeatureStats, clone_model
 
 ChannelImportance = Literal["activation", "l2"]
 ChannelCompensation = Literal["none", "mean", "regression"]
-_TRACE_INPUT = (1, 3, 64, 64)
 
 
 def expanding_blocks(model: MobileURSONet) -> list[int]:
@@ -40,23 +40,12 @@ def block_layers(block: InvertedResidual) -> list[nn.Module]:
 
 
 def hidden_group(model: MobileURSONet, block: int, remove: list[int], *, scoring: bool = False) -> tp.dependency.Group:
-    """torch-pruning's group for deleting hidden channels ``remove`` of ``features[block]``, verified (``scoring``:
-    a group of every channel, for an importance, which is never pruned)."""
-    with torch.enable_grad():  # the dependency graph is traced through autograd
-        dg = tp.DependencyGraph().build_dependency(model, example_inputs=torch.zeros(_TRACE_INPUT), verbose=False)
+    """torch-pruning's group for deleting hidden channels ``remove`` of ``features[block]``, verified: its weighted
+    layers must be exactly the block's expand conv, BNs, depthwise and project conv (``scoring``: a group of every
+    channel, for an importance, which is never pruned)."""
     layers = block_layers(model.features[block])
-    group = dg.get_pruning_group(layers[0], tp.prune_conv_out_channels, idxs=remove)
-    touched = {id(item.dep.target.module) for item in group if _has_weights(item.dep.target.module)}
-    if touched != {id(m) for m in layers}:
-        names = sorted(n for n, m in model.named_modules() if id(m) in touched)
-        raise RuntimeError(f"unexpected coupling of block {block}'s hidden channels: {names}")
-    if not scoring and not dg.check_pruning_group(group):
-        raise ValueError(f"block {block}: would delete every hidden channel")
-    return group
-
-
-def _has_weights(obj: object) -> bool:
-    return isinstance(obj, nn.Module) and any(True for _ in obj.parameters(recurse=False))
+    empty = None if scoring else f"block {block}: would delete every hidden channel"
+    return verified_group(model, layers[0], remove, layers, f"block {block}'s hidden channels", empty=empty)
 
 
 @torch.no_grad()
@@ -150,7 +139,7 @@ def prune_hidden(
     With ``stats`` (``hidden_stats`` on calibration images) the deleted channels are compensated ``how``
     (:func:`compensate`)."""
     m = clone_model(model)
-    hidden = list(m.config.hidden_channels or _widths(m))
+    hidden = list(m.config.hidden_channels or default_hidden_channels(m.config.width_mult))
     for b, kept in sorted(keep.items()):
         n = m.features[b].conv[2].in_channels
         kept = np.unique(np.asarray(kept, dtype=np.int64))
@@ -165,8 +154,3 @@ def prune_hidden(
         hidden[b - 1] = int(kept.size)
     m.set_config(replace(m.config, hidden_channels=tuple(hidden)))
     return m
-
-
-def _widths(model: MobileURSONet) -> tuple[int, ...]:
-    blocks = [m for m in model.features if isinstance(m, InvertedResidual)]
-    return tuple(b.conv[-2].in_channels for b in blocks)

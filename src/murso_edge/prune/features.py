@@ -17,10 +17,8 @@ import torch
 import torch_pruning as tp
 
 from murso_edge.model.ursonet import MobileURSONet
+from murso_edge.prune.groups import verified_group
 from murso_edge.prune.head import FeatureStats, clone_model, ori_last
-
-# Any input works for tracing: the network is convolutional up to a global pool; this one is cheap.
-_TRACE_INPUT = (1, 3, 64, 64)
 
 
 def coupled_modules(model: MobileURSONet) -> list[torch.nn.Module]:
@@ -30,24 +28,12 @@ def coupled_modules(model: MobileURSONet) -> list[torch.nn.Module]:
 
 
 def feature_group(model: MobileURSONet, remove: list[int]) -> tp.dependency.Group:
-    """torch-pruning's group for deleting output channels ``remove`` of the backbone's last conv, verified."""
-    with torch.enable_grad():  # the dependency graph is traced through autograd
-        dg = tp.DependencyGraph().build_dependency(model, example_inputs=torch.zeros(_TRACE_INPUT), verbose=False)
-    conv = coupled_modules(model)[0]
-    group = dg.get_pruning_group(conv, tp.prune_conv_out_channels, idxs=remove)
-    # the group also lists the parameter-free ops in between (ReLU6, pool, flatten, transposes): only layers with
-    # weights are cut, and those must be exactly the four coupled ones
-    touched = {id(m) for m in (item.dep.target.module for item in group) if _has_weights(m)}
-    if touched != {id(m) for m in coupled_modules(model)}:
-        names = sorted(n for n, m in model.named_modules() if id(m) in touched)
-        raise RuntimeError(f"unexpected coupling of the head inputs: {names}")
-    if not dg.check_pruning_group(group):
-        raise ValueError("prune_features would delete every head input")
-    return group
-
-
-def _has_weights(obj: object) -> bool:
-    return isinstance(obj, torch.nn.Module) and any(True for _ in obj.parameters(recurse=False))
+    """torch-pruning's group for deleting output channels ``remove`` of the backbone's last conv, verified: its
+    weighted layers must be exactly the four coupled ones."""
+    layers = coupled_modules(model)
+    return verified_group(
+        model, layers[0], remove, layers, "the head inputs", empty="prune_features would delete every head input"
+    )
 
 
 Compensation = Literal["none", "mean", "regression"]

@@ -10,7 +10,7 @@ bottom (``pipeline/registry.py``).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict
 from typing import Any, Literal
 
@@ -308,10 +308,20 @@ def run_prune_channels(cfg: PruneChannelsSettings, model: MobileURSONet, ctx: St
     missing = [b for b in cfg.blocks if b not in present]
     if missing:  # a width multiplier other than 1 still has blocks 2..17; this is for a foreign model
         raise UserError(f"field 'blocks': {missing} are not expanding blocks of this model")
-    stats = None
+    batches = None
     if cfg.uses_calibration():
         batches = (torch.from_numpy(x) for x in ctx.calibration_arrays(cfg.batch_size, "prune_channels"))
-        stats = hidden_stats(model, batches, cfg.blocks)
+    pruned, widths = select_and_prune_channels(cfg, model, batches)
+    return StageOutcome(model=pruned, details=_sizes(model, pruned) | {"hidden_before_after": widths})
+
+
+def select_and_prune_channels(
+    cfg: PruneChannelsSettings, model: MobileURSONet, batches: Iterable[torch.Tensor] | None
+) -> tuple[MobileURSONet, dict[str, list[int]]]:
+    """The stage's work on pre-processed calibration ``batches`` (None when ``cfg`` reads none): score each named
+    block's hidden channels, keep the ``cfg.kept`` best, prune and compensate; also ``{features.B: [before, after]}``.
+    One function for the stage and the sweep benchmark, so the benchmark measures what the stage does."""
+    stats = hidden_stats(model, batches, cfg.blocks) if batches is not None else None
     keep: dict[int, np.ndarray] = {}
     widths: dict[str, list[int]] = {}
     for b in cfg.blocks:
@@ -320,8 +330,7 @@ def run_prune_channels(cfg: PruneChannelsSettings, model: MobileURSONet, ctx: St
         score = channel_importance(model, b, cfg.importance, None if stats is None else stats[b])
         keep[b] = np.sort(np.argsort(-score, kind="stable")[:n])
         widths[f"features.{b}"] = [width, n]
-    pruned = prune_hidden(model, keep, stats, cfg.compensate)
-    return StageOutcome(model=pruned, details=_sizes(model, pruned) | {"hidden_before_after": widths})
+    return prune_hidden(model, keep, stats, cfg.compensate), widths
 
 
 StageFn = Callable[[Any, MobileURSONet, StageContext], StageOutcome]
