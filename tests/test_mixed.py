@@ -360,6 +360,9 @@ def test_mixed_precision_stage_end_to_end(tmp_path, tiny_checkpoint):
     # the limit is checked on its own validation images (12), not on the 8 the sensitivity scored
     assert isinstance(ctl["met"], bool) and ctl["rounds"][0]["val"]["n"] == 12 and ctl["validation"]["n"] == 12
     assert isinstance(ctl["conclusive"], bool)
+    # measured against the stage's input (the default reference) and the recipe's float model, both recorded
+    assert set(ctl["rounds"][0]["val_vs"]) == {"input", "float"}
+    assert ctl["rounds"][0]["val"] == ctl["rounds"][0]["val_vs"]["input"]
     r = CliRunner().invoke(
         app,
         [
@@ -429,3 +432,37 @@ def test_qat_stage_with_narrow_bits_writes_qcdq(tmp_path, tiny_checkpoint):
     assert cand["param_bytes_packed"] == analyse(art).param_bytes_packed < cand["param_bytes"]
     # the artifact computes what the fake-quantized torch graph computed: the same ESA on the same images
     assert cand["metrics"]["esa"] == pytest.approx(cand["torch_metrics"]["esa"], rel=1e-5)
+
+
+def test_validation_check_measures_against_the_input_and_the_float_model(tmp_path):
+    """The max_esa_rel check scores the candidate against both references: a candidate that *is* the recipe's
+    float model changes by exactly 0 against ``float`` and by the input model's own difference against ``input``
+    (computed here from the two models' per-image scores); ``reference`` picks which one the verdict reads."""
+    import copy
+
+    from murso_edge.mixed.stage import MixedPrecisionSettings, _val_scores, _ValidationCheck
+    from murso_edge.model import MobileURSONet
+    from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
+    from murso_edge.pipeline.base import StageContext
+    from murso_edge.qat.prepare import deployable_float
+
+    torch.manual_seed(0)
+    float_model = MobileURSONet(bins=4, position_encoding="uv_logz").eval()
+    received = copy.deepcopy(float_model)
+    with torch.no_grad():
+        received.pos[0].bias.add_(torch.tensor([0.05, -0.05, 0.1]))
+    meta = CheckpointMeta(preprocessing=Preprocessing(input_width=64, input_height=40))
+    ctx = StageContext(meta=meta, seed=0, stage_dir=tmp_path, baseline=float_model, eval_data=None,
+                       eval_batch_size=8, calibration_data=None, evaluate_torch=None, evaluate_onnx=None)  # fmt: skip
+    for reference in ("input", "float"):
+        cfg = MixedPrecisionSettings.model_validate(
+            {"param_bytes": 10**6, "images": 8, "batch_size": 4, "validation": {"n": 8, "reference": reference}}
+        )
+        check = _ValidationCheck(cfg, received, ctx)
+        chosen, every = check.changes(deployable_float(float_model))
+        assert every["float"]["esa_rel"] == 0.0 and every["float"]["n"] == 8
+        s_float = _val_scores(deployable_float(float_model), check.images, 8)
+        s_input = _val_scores(deployable_float(received), check.images, 8)
+        assert every["input"]["esa_rel"] == pytest.approx((s_float - s_input).mean() / s_input.mean())
+        assert abs(every["input"]["esa_rel"]) > 1e-4
+        assert chosen == every[reference]

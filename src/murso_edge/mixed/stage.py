@@ -9,7 +9,8 @@ measured sensitivity under a packed-bytes budget and/or an ESA limit, then recov
    packed parameter bytes fit ``param_bytes``; without a budget, while the predicted change stays <= max_esa_rel.
 3. QAT with the chosen bits (``qat.stage.train_qat`` with ``scheme.weight_bits`` / ``input_bits`` set), export
    (``qat.qcdq.export_qcdq``).
-4. Accuracy control (``accuracy_control``, with ``max_esa_rel``): the fake-quantized model's ESA change on
+4. Accuracy control (``accuracy_control``, with ``max_esa_rel``): the fake-quantized model's ESA change (against
+   ``validation.reference``: the model this stage receives, or the recipe's float model; both recorded) on
    ``validation.n`` validation images (never the test images; 500 by default, not the sensitivity's few: the
    paired standard error of 64 images is ~2.5 %, as large as a 3 % limit) is measured; while it exceeds
    ``max_esa_rel``, the lowered layers with the highest measured sensitivity are raised one step and QAT runs
@@ -55,6 +56,10 @@ class ValidationCheck(BaseModel):
 
     seed: int | None = 1
     n: int = Field(500, ge=8)
+    # what max_esa_rel is measured against: ``input``, the model this stage receives (after any pruning: what
+    # raising bits can win back), or ``float``, the recipe's float model (what the report's degradation and the
+    # gate read). Both changes are recorded in every round either way.
+    reference: Literal["input", "float"] = "input"
 
 
 class MixedPrecisionSettings(QatSettings):
@@ -152,22 +157,42 @@ def _sensitivity(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> dict[
     return result
 
 
-def _val_change(fq, model, images, batch_size: int) -> dict[str, float]:
-    """ESA change of the fake-quantized model against the float one on the sensitivity (validation) images."""
+def _val_scores(m, images, batch_size: int) -> np.ndarray:
+    """Per-image ESA scores of ``m`` (a model with ``predict``) on the validation images."""
     from murso_edge.metrics.esa import esa_score
-    from murso_edge.qat.prepare import deployable_float
-    from murso_edge.sensitivity import paired
 
-    def scores(m) -> np.ndarray:
-        qs, ts = [], []
-        with torch.no_grad():
-            for i in range(0, len(images.x), batch_size):
-                q, t = m.predict(torch.from_numpy(images.x[i : i + batch_size]))
-                qs.append(q.numpy())
-                ts.append(t.numpy())
-        return esa_score(images.q, images.t, np.concatenate(qs), np.concatenate(ts))["per_image"]["score"]
+    qs, ts = [], []
+    with torch.no_grad():
+        for i in range(0, len(images.x), batch_size):
+            q, t = m.predict(torch.from_numpy(images.x[i : i + batch_size]))
+            qs.append(q.numpy())
+            ts.append(t.numpy())
+    return esa_score(images.q, images.t, np.concatenate(qs), np.concatenate(ts))["per_image"]["score"]
 
-    return paired(scores(deployable_float(model)), scores(fq))
+
+class _ValidationCheck:
+    """The fake-quantized model's paired ESA change on the validation images against the stage's input model and
+    against the recipe's float model; the two references are scored once, the candidate every round."""
+
+    def __init__(self, cfg: MixedPrecisionSettings, model, ctx: StageContext) -> None:
+        from murso_edge.qat.prepare import deployable_float
+
+        self.images = _images(ctx, "val", cfg.validation.n, cfg.validation.seed)
+        self.batch_size = cfg.sensitivity.batch_size
+        self.reference = cfg.validation.reference
+        self.base = {"input": _val_scores(deployable_float(model), self.images, self.batch_size)}
+        if ctx.baseline is not None:
+            self.base["float"] = _val_scores(deployable_float(ctx.baseline), self.images, self.batch_size)
+        elif self.reference == "float":
+            raise UserError("field 'validation.reference': float needs the recipe's float model, which is absent")
+
+    def changes(self, fq) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+        """(the change max_esa_rel is checked on, {reference: change} for every reference)."""
+        from murso_edge.sensitivity import paired
+
+        new = _val_scores(fq, self.images, self.batch_size)
+        every = {ref: paired(base, new) for ref, base in self.base.items()}
+        return every[self.reference], every
 
 
 def verdict(change: dict[str, float] | None, limit: float | None) -> tuple[bool, bool]:
@@ -199,7 +224,7 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
     say(f"mixed_precision: {len(plan.weight_bits)} layers below 8 bits, ~{plan.param_bytes:,} B packed, "
         f"predicted (before QAT) {100 * plan.predicted_esa_rel:+.1f} % ESA")  # fmt: skip
     rounds: list[dict[str, Any]] = []
-    images = None  # the validation images of the max_esa_rel check, rendered once
+    check: _ValidationCheck | None = None  # the max_esa_rel check's images and references, made once
     control = cfg.accuracy_control
     weight_bits = dict(plan.weight_bits)
     while True:
@@ -211,12 +236,11 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
         fq, details = train_qat(qcfg, model, ctx)
         if not ctx.writes:
             return StageOutcome(model=model, details=details, changed=False)
-        change = None
+        change, every = None, None
         if cfg.max_esa_rel is not None:
-            if images is None:
-                images = _images(ctx, "val", cfg.validation.n, cfg.validation.seed)
-            change = _val_change(fq, model, images, cfg.sensitivity.batch_size)
-        rounds.append({"weight_bits": dict(weight_bits), "val": change, "images": details["images"]})
+            check = check or _ValidationCheck(cfg, model, ctx)
+            change, every = check.changes(fq)
+        rounds.append({"weight_bits": dict(weight_bits), "val": change, "val_vs": every, "images": details["images"]})
         met, conclusive = verdict(change, cfg.max_esa_rel)
         if met or control is None or len(rounds) > control.rounds:
             break
@@ -229,7 +253,8 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
             f"raising {', '.join(lowered[: control.raise_per_round])}")  # fmt: skip
     if cfg.max_esa_rel is not None and not met:
         say(
-            f"mixed_precision: max_esa_rel {cfg.max_esa_rel} NOT met (validation change "
+            f"mixed_precision: max_esa_rel {cfg.max_esa_rel} NOT met (validation change against the "
+            f"{cfg.validation.reference} model "
             f"{100 * change['esa_rel']:+.2f} % +- {100 * change['esa_rel_se']:.2f} after {len(rounds)} QAT runs)"
         )
     if not conclusive:
