@@ -48,6 +48,30 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
+@pytest.fixture
+def stage_context(tmp_path):
+    """``make(baseline, meta=None, eval_data=None)``: a StageContext without calibration data or evaluators, for
+    stage functions run directly (the 64x40 tiny model's pre-processing when ``meta`` is None)."""
+    from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
+    from murso_edge.pipeline.base import StageContext
+
+    def make(baseline, meta=None, eval_data=None):
+        meta = meta or CheckpointMeta(preprocessing=Preprocessing(input_width=64, input_height=40))
+        return StageContext(
+            meta=meta,
+            seed=0,
+            stage_dir=tmp_path,
+            baseline=baseline,
+            eval_data=eval_data,
+            eval_batch_size=8,
+            calibration_data=None,
+            evaluate_torch=None,
+            evaluate_onnx=None,
+        )
+
+    return make
+
+
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory):
     """An untrained 4-bin model at 64x40 input, saved in murso-edge's checkpoint format."""

@@ -81,16 +81,10 @@ def test_feature_distillation_alone_moves_the_features_towards_the_teacher():
         with torch.no_grad():
             return float(feature_loss(student.forward_features(x), teacher.forward_features(x)))
 
-    class Repeat(torch.utils.data.Dataset):
-        def __len__(self):
-            return 80
-
-        def __getitem__(self, i):
-            return data[i % 4]
-
     before = distance()
+    repeated = torch.utils.data.ConcatDataset([data] * 20)
     fit(
-        student, Repeat(), torch.optim.AdamW(student.features[-1].parameters(), lr=1e-3), lambda _: 1e-3,
+        student, repeated, torch.optim.AdamW(student.features[-1].parameters(), lr=1e-3), lambda _: 1e-3,
         FitRun(head=student.config, total_images=80, batch_size=4), teacher=Teacher(teacher, teacher.config, settings),
         train_mode=lambda m: m.eval(),
     )  # fmt: skip
@@ -103,17 +97,13 @@ def test_feature_distillation_needs_a_backbone_module():
         PooledFeatures(torch.nn.Linear(2, 2))
 
 
-def test_feature_distillation_refuses_pruned_features(tmp_path):
+def test_feature_distillation_refuses_pruned_features(stage_context):
     """After ``prune_features`` the student has fewer features than its teacher: refused by name before training."""
-    from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
-    from murso_edge.pipeline.base import StageContext
     from murso_edge.train.finetune import FinetuneSettings, finetune_model
 
     teacher = MobileURSONet(bins=4, position_encoding="uv_logz")
     student = MobileURSONet(bins=4, position_encoding="uv_logz", num_features=640)
-    meta = CheckpointMeta(preprocessing=Preprocessing(input_width=64, input_height=40))
-    ctx = StageContext(meta=meta, seed=0, stage_dir=tmp_path, baseline=teacher, eval_data=None, eval_batch_size=8,
-                       calibration_data=None, evaluate_torch=None, evaluate_onnx=None)  # fmt: skip
+    ctx = stage_context(teacher)
     cfg = FinetuneSettings.model_validate({"images": 8, "batch_size": 4, "distill": {"feature_weight": 1.0}})
     with pytest.raises(UserError, match="640 backbone features and its teacher 1280"):
         finetune_model(cfg, student, ctx, student.config)

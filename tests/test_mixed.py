@@ -434,7 +434,7 @@ def test_qat_stage_with_narrow_bits_writes_qcdq(tmp_path, tiny_checkpoint):
     assert cand["metrics"]["esa"] == pytest.approx(cand["torch_metrics"]["esa"], rel=1e-5)
 
 
-def test_validation_check_measures_against_the_input_and_the_float_model(tmp_path):
+def test_validation_check_measures_against_the_input_and_the_float_model(stage_context):
     """The max_esa_rel check scores the candidate against both references: a candidate that *is* the recipe's
     float model changes by exactly 0 against ``float`` and by the input model's own difference against ``input``
     (computed here from the two models' per-image scores); ``reference`` picks which one the verdict reads."""
@@ -442,8 +442,6 @@ def test_validation_check_measures_against_the_input_and_the_float_model(tmp_pat
 
     from murso_edge.mixed.stage import MixedPrecisionSettings, _val_scores, _ValidationCheck
     from murso_edge.model import MobileURSONet
-    from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
-    from murso_edge.pipeline.base import StageContext
     from murso_edge.qat.prepare import deployable_float
 
     torch.manual_seed(0)
@@ -451,9 +449,7 @@ def test_validation_check_measures_against_the_input_and_the_float_model(tmp_pat
     received = copy.deepcopy(float_model)
     with torch.no_grad():
         received.pos[0].bias.add_(torch.tensor([0.05, -0.05, 0.1]))
-    meta = CheckpointMeta(preprocessing=Preprocessing(input_width=64, input_height=40))
-    ctx = StageContext(meta=meta, seed=0, stage_dir=tmp_path, baseline=float_model, eval_data=None,
-                       eval_batch_size=8, calibration_data=None, evaluate_torch=None, evaluate_onnx=None)  # fmt: skip
+    ctx = stage_context(float_model)
     for reference in ("input", "float"):
         cfg = MixedPrecisionSettings.model_validate(
             {"param_bytes": 10**6, "images": 8, "batch_size": 4, "validation": {"n": 8, "reference": reference}}

@@ -230,18 +230,16 @@ def test_torchrun_two_processes_gloo_end_with_identical_weights(tmp_path):
 
 
 @pytest.mark.slow
-def test_finetune_keep_best_returns_the_best_state_on_validation(tiny_checkpoint, tmp_path):
+def test_finetune_keep_best_returns_the_best_state_on_validation(tiny_checkpoint, stage_context):
     """With keep_best, the stage's model is the state with the lowest validation ESA among those it scored (the
     starting model included); its validation ESA, measured again here, is that minimum."""
     from murso_edge.data.sources import open_dataset
     from murso_edge.evaluate import evaluate_predictor, torch_predictor
-    from murso_edge.pipeline.base import StageContext
     from murso_edge.train.finetune import FinetuneSettings, run_finetune
 
     model, meta = load_checkpoint(tiny_checkpoint)
     ev = open_dataset("synthetic", "test", meta, 8)
-    ctx = StageContext(meta=meta, seed=0, stage_dir=tmp_path, baseline=model, eval_data=ev, eval_batch_size=8,
-                       calibration_data=None, evaluate_torch=None, evaluate_onnx=None)  # fmt: skip
+    ctx = stage_context(model, meta, ev)
     cfg = FinetuneSettings.model_validate(
         {"images": 24, "batch_size": 4, "optim": {"lr": 3e-3}, "keep_best": {"every_images": 8, "val_images": 16}}
     )
@@ -274,16 +272,14 @@ def test_weight_average_by_hand():
 
 
 @pytest.mark.slow
-def test_finetune_average_is_the_ema_of_the_trajectory(tiny_checkpoint, tmp_path):
+def test_finetune_average_is_the_ema_of_the_trajectory(tiny_checkpoint, stage_context):
     """The stage's averaged weights equal an EMA computed here from the weights a plain run passes through."""
     import copy
 
-    from murso_edge.pipeline.base import StageContext
     from murso_edge.train.finetune import FinetuneSettings, finetune_model
 
     model, meta = load_checkpoint(tiny_checkpoint)
-    ctx = StageContext(meta=meta, seed=0, stage_dir=tmp_path, baseline=model, eval_data=None, eval_batch_size=8,
-                       calibration_data=None, evaluate_torch=None, evaluate_onnx=None)  # fmt: skip
+    ctx = stage_context(model, meta)
     base = {"images": 24, "batch_size": 4, "optim": {"lr": 3e-3}, "threads": 1}
     trail: list[tuple[int, torch.Tensor]] = []
 
@@ -344,18 +340,14 @@ def test_mode_margin_loss_by_hand():
     assert mode_margin_loss(logits(0.6, 0.4), logits(0.9, 0.1), h).item() == pytest.approx(0.25, abs=1e-5)
 
 
-def test_margin_term_on_a_regression_head_is_a_user_error(tmp_path):
+def test_margin_term_on_a_regression_head_is_a_user_error(stage_context):
     """The mode-margin term needs orientation bins; on a regression head it is refused by name, before training."""
     from murso_edge.errors import UserError
     from murso_edge.model import MobileURSONet
-    from murso_edge.model.checkpoint import CheckpointMeta, Preprocessing
-    from murso_edge.pipeline.base import StageContext
     from murso_edge.train.finetune import FinetuneSettings, finetune_model
 
     model = MobileURSONet(bins=None, position_encoding="uv_logz")
-    meta = CheckpointMeta(preprocessing=Preprocessing(input_width=64, input_height=40))
-    ctx = StageContext(meta=meta, seed=0, stage_dir=tmp_path, baseline=model, eval_data=None, eval_batch_size=8,
-                       calibration_data=None, evaluate_torch=None, evaluate_onnx=None)  # fmt: skip
+    ctx = stage_context(model)
     cfg = FinetuneSettings.model_validate({"images": 8, "batch_size": 4, "distill": {"margin_weight": 1.0}})
     with pytest.raises(UserError, match="distill.margin_weight"):
         finetune_model(cfg, model, ctx, model.config)
