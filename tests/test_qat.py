@@ -575,8 +575,11 @@ def test_fake_quant_trains_the_int32_bias_the_artifact_carries():
     with torch.no_grad():
         f_pos, f_ori = prepared(x)
         t_pos, t_ori = converted(x)
-    np.testing.assert_allclose(f_pos.numpy(), t_pos.numpy(), rtol=0, atol=1e-4)
-    np.testing.assert_allclose(f_ori.numpy(), t_ori.numpy(), rtol=0, atol=1e-4)
+    # per image: the two graphs sum in different orders (and differently at 1 and 2 torch threads), so an activation
+    # that lies on a rounding boundary may round the other way in one of them: one image of the six may differ by a
+    # few output steps (seen: 2.9e-3 at 1 thread); the others agree to 1e-4
+    diff = np.maximum(np.abs(f_pos - t_pos).amax(dim=1).numpy(), np.abs(f_ori - t_ori).amax(dim=1).numpy())
+    assert (diff > 1e-4).sum() <= 1 and diff.max() < 1e-2, diff
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU-only machine's answers")
