@@ -121,3 +121,21 @@ def test_qat_stages_refuse_feature_distillation(kind):
     extra = {"param_bytes": 1_000_000} if kind == "mixed_precision" else {}
     with pytest.raises(ValidationError, match="distill.feature_weight"):
         cls.model_validate({"kind": kind, "images": 8, "batch_size": 4, "distill": {"feature_weight": 1.0}, **extra})
+
+
+def test_a_failed_run_leaves_no_feature_hooks():
+    """The hooks come off the student and the teacher even when the run stops with an error (here a validation
+    hook that raises after the first step), so a caller that catches it is left with plain models."""
+    teacher, student, data = _pair()
+
+    def validate(state, means, lr):
+        raise RuntimeError("validation failed")
+
+    with pytest.raises(RuntimeError, match="validation failed"):
+        fit(
+            student, data, torch.optim.SGD(student.parameters(), lr=0.0), lambda _: 0.0,
+            FitRun(head=student.config, total_images=4, batch_size=4),
+            teacher=Teacher(teacher, teacher.config, DistillSettings(feature_weight=1.0)),
+            hooks=FitHooks(validate=validate, validate_every=4), train_mode=lambda m: m.eval(),
+        )  # fmt: skip
+    assert not student.features._forward_hooks and not teacher.features._forward_hooks

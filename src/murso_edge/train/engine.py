@@ -210,60 +210,62 @@ def fit(
     run_loss = {"ori": 0.0, "pos": 0.0, "distill": 0.0, "n": 0}
     t0, wall0 = time.time(), state.wall_s
     bar = Progress(run.progress, stop_at, initial=start, disable=rank != 0)
-    train_mode(model)
-    for batch in loader:
-        x, q, t = batch[0].to(device, memory_format=run.memory_format), batch[1].to(device), batch[2].to(device)
-        lr = schedule(state.images_seen)
-        for g in optimizer.param_groups:
-            g["lr"] = lr * g.get("lr_ratio", 1.0)
-        for cb in callbacks:
-            cb.on_step(model, state.images_seen)
-        pos_out, ori_out = net(x)
-        l_pos = position_loss(pos_out, t, head.position_encoding)
-        l_ori = orientation_loss_bins(ori_out, q, t, bins, h_bins)
-        loss = run.beta * l_ori + l_pos
-        l_dist = torch.zeros(())
-        if teacher is not None:
-            weights = _group_weights(teacher, batch)
-            with torch.no_grad():
-                t_out = teacher.model(x)
-            l_dist = distill_loss(
-                teacher.settings, (pos_out, ori_out), t_out, head, teacher.config, h_bins, weights=weights
-            )
-            if taps is not None:
-                l_dist = l_dist + teacher.settings.feature_weight * feature_loss(
-                    taps[0].value, taps[1].value, weights=weights
+    try:
+        train_mode(model)
+        for batch in loader:
+            x, q, t = batch[0].to(device, memory_format=run.memory_format), batch[1].to(device), batch[2].to(device)
+            lr = schedule(state.images_seen)
+            for g in optimizer.param_groups:
+                g["lr"] = lr * g.get("lr_ratio", 1.0)
+            for cb in callbacks:
+                cb.on_step(model, state.images_seen)
+            pos_out, ori_out = net(x)
+            l_pos = position_loss(pos_out, t, head.position_encoding)
+            l_ori = orientation_loss_bins(ori_out, q, t, bins, h_bins)
+            loss = run.beta * l_ori + l_pos
+            l_dist = torch.zeros(())
+            if teacher is not None:
+                weights = _group_weights(teacher, batch)
+                with torch.no_grad():
+                    t_out = teacher.model(x)
+                l_dist = distill_loss(
+                    teacher.settings, (pos_out, ori_out), t_out, head, teacher.config, h_bins, weights=weights
                 )
-            loss = teacher.settings.label_weight * loss + l_dist
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if run.grad_clip:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), run.grad_clip)
-        optimizer.step()
-        before = state.images_seen
-        state.images_seen += step_images
-        state.wall_s = wall0 + time.time() - t0
-        run_loss["ori"] += l_ori.item() * batch_size
-        run_loss["pos"] += l_pos.item() * batch_size
-        run_loss["distill"] += float(l_dist.item()) * batch_size
-        run_loss["n"] += batch_size
-        bar.update(step_images, lambda losses=run_loss, lr=lr: _loss_stats(losses, lr, teacher is not None))
-        seen = state.images_seen
-        if hooks.validate is not None and (crossed(before, seen, hooks.validate_every) or seen >= total_images):
-            n = max(1, run_loss["n"])
-            means = {k: run_loss[k] / n for k in ("ori", "pos", "distill")}
-            row = hooks.validate(state, means, lr)
-            state.log.append(row)
-            run_loss = {"ori": 0.0, "pos": 0.0, "distill": 0.0, "n": 0}
-            if hooks.on_log is not None:
-                hooks.on_log(state.log)
-            bar.write(_row_text(row))
-            train_mode(model)
-        if hooks.checkpoint is not None and (crossed(before, seen, hooks.checkpoint_every) or seen >= stop_at):
-            hooks.checkpoint(state)
-    bar.close()
-    for tap in taps or ():
-        tap.close()
+                if taps is not None:
+                    l_dist = l_dist + teacher.settings.feature_weight * feature_loss(
+                        taps[0].value, taps[1].value, weights=weights
+                    )
+                loss = teacher.settings.label_weight * loss + l_dist
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if run.grad_clip:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), run.grad_clip)
+            optimizer.step()
+            before = state.images_seen
+            state.images_seen += step_images
+            state.wall_s = wall0 + time.time() - t0
+            run_loss["ori"] += l_ori.item() * batch_size
+            run_loss["pos"] += l_pos.item() * batch_size
+            run_loss["distill"] += float(l_dist.item()) * batch_size
+            run_loss["n"] += batch_size
+            bar.update(step_images, lambda losses=run_loss, lr=lr: _loss_stats(losses, lr, teacher is not None))
+            seen = state.images_seen
+            if hooks.validate is not None and (crossed(before, seen, hooks.validate_every) or seen >= total_images):
+                n = max(1, run_loss["n"])
+                means = {k: run_loss[k] / n for k in ("ori", "pos", "distill")}
+                row = hooks.validate(state, means, lr)
+                state.log.append(row)
+                run_loss = {"ori": 0.0, "pos": 0.0, "distill": 0.0, "n": 0}
+                if hooks.on_log is not None:
+                    hooks.on_log(state.log)
+                bar.write(_row_text(row))
+                train_mode(model)
+            if hooks.checkpoint is not None and (crossed(before, seen, hooks.checkpoint_every) or seen >= stop_at):
+                hooks.checkpoint(state)
+        bar.close()
+    finally:  # a failed run leaves no hook on the caller's models
+        for tap in taps or ():
+            tap.close()
     return state
 
 
