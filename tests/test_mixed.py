@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+import pydantic
 import onnxruntime as ort
 import pytest
 import torch
@@ -357,8 +358,9 @@ def test_mixed_precision_stage_end_to_end(tmp_path, tiny_checkpoint):
     art = tmp_path / "out" / cand["file"]
     assert cand["param_bytes_packed"] == analyse(art).param_bytes_packed <= 1_500_000 < cand["param_bytes"]
     ctl = rep["stages"][0]["details"]["mixed"]["accuracy_control"]
-    # the limit is checked on its own validation images (12), not on the 8 the sensitivity scored
+    # the limit is checked on its own validation images (12), not on the 8 the sensitivity scored: images 8..19
     assert isinstance(ctl["met"], bool) and ctl["rounds"][0]["val"]["n"] == 12 and ctl["validation"]["n"] == 12
+    assert ctl["validation"]["first_image"] == 8
     assert isinstance(ctl["conclusive"], bool)
     # measured against the stage's input (the default reference) and the recipe's float model, both recorded
     assert set(ctl["rounds"][0]["val_vs"]) == {"input", "float"}
@@ -462,3 +464,35 @@ def test_validation_check_measures_against_the_input_and_the_float_model(stage_c
         assert every["input"]["esa_rel"] == pytest.approx((s_float - s_input).mean() / s_input.mean())
         assert abs(every["input"]["esa_rel"]) > 1e-4
         assert chosen == every[reference]
+
+
+def test_validation_images_follow_the_images_the_plan_was_chosen_on(stage_context):
+    """The max_esa_rel check scores images the sensitivity did not (the plan was chosen on those): with both on
+    the validation split and seed, it starts where the sensitivity's images end; on another seed, or when
+    ``first_image`` is set, where it is told. Compared with images rendered directly by index."""
+    from murso_edge.data.geometry import Camera
+    from murso_edge.data.sources import scene_of
+    from murso_edge.data.synthetic import render_sample
+    from murso_edge.mixed.stage import MixedPrecisionSettings, ValidationCheck, _ValidationCheck, validation_offset
+    from murso_edge.model import MobileURSONet
+
+    sens = {"n_images": 8, "settings": {"split": "val", "seed": 1, "n": 8}}
+    assert validation_offset(ValidationCheck(), sens) == 8
+    assert validation_offset(ValidationCheck(seed=5), sens) == 0
+    assert validation_offset(ValidationCheck(), {**sens, "settings": {"split": "train", "seed": 1}}) == 0
+    assert validation_offset(ValidationCheck(first_image=3), sens) == 3
+
+    torch.manual_seed(0)
+    model = MobileURSONet(bins=4, position_encoding="uv_logz").eval()
+    ctx = stage_context(model)
+    cfg = MixedPrecisionSettings.model_validate({"param_bytes": 10**6, "images": 8, "batch_size": 4, "validation": {"n": 8}})
+    check = _ValidationCheck(cfg, model, ctx, validation_offset(cfg.validation, sens))
+    pre = ctx.pre
+    cam = Camera.speed().resized(pre.input_width, pre.input_height)
+    for k in range(8):
+        _, q, t = render_sample(1, 8 + k, cam, scene_of(ctx.meta))
+        np.testing.assert_array_equal(check.images.q[k], q)
+        np.testing.assert_array_equal(check.images.t[k], t)
+    with pytest.raises(pydantic.ValidationError, match="first_image"):
+        MixedPrecisionSettings.model_validate({"param_bytes": 10**6, "validation": {"first_image": -1}})
+

@@ -19,20 +19,27 @@ def scene_of(meta: CheckpointMeta) -> SceneSpec:
     return SceneSpec(**scene) if scene else SceneSpec()
 
 
-def open_dataset(data: str, split: str, meta: CheckpointMeta, n: int | None = None, seed: int | None = None):
-    """A ``PoseDataset`` for ``--data``/``--split``; synthetic splits render at the model's input size."""
+def open_dataset(
+    data: str, split: str, meta: CheckpointMeta, n: int | None = None, seed: int | None = None, offset: int = 0
+):
+    """A ``PoseDataset`` for ``--data``/``--split``; synthetic splits render at the model's input size. ``offset``:
+    the split's first image taken (images scored elsewhere, e.g. a search's, are skipped)."""
     if data == SYNTHETIC:
         if split not in SPLIT_SEEDS and seed is None:
             raise UserError(f"--split {split!r}: unknown synthetic split (expected one of {', '.join(SPLIT_SEEDS)})")
         cam = Camera.speed().resized(meta.preprocessing.input_width, meta.preprocessing.input_height)
         return SyntheticDataset(
-            SPLIT_SEEDS.get(split, 0) if seed is None else seed, n or DEFAULT_SYNTHETIC_IMAGES, cam, scene_of(meta)
+            SPLIT_SEEDS.get(split, 0) if seed is None else seed,
+            n or DEFAULT_SYNTHETIC_IMAGES,
+            cam,
+            scene_of(meta),
+            offset=offset,
         )
     from murso_edge.data.speed import SpeedDataset, Subset
 
     ds = SpeedDataset(Path(data), split)
-    if n is not None and n < len(ds):
+    if offset or (n is not None and n < len(ds)):
         import numpy as np
 
-        return Subset(ds, np.arange(n))
+        return Subset(ds, np.arange(min(offset, len(ds)), min(offset + (n or len(ds)), len(ds))))
     return ds

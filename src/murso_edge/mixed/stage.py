@@ -12,7 +12,8 @@ measured sensitivity under a packed-bytes budget and/or an ESA limit, then recov
 4. Accuracy control (``accuracy_control``, with ``max_esa_rel``): the fake-quantized model's ESA change (against
    ``validation.reference``: the model this stage receives, or the recipe's float model; both recorded) on
    ``validation.n`` validation images (never the test images; 500 by default, not the sensitivity's few: the
-   paired standard error of 64 images is ~2.5 %, as large as a 3 % limit) is measured; while it exceeds
+   paired standard error of 64 images is ~2.5 %, as large as a 3 % limit; by default the ones after the
+   sensitivity's, which chose the plan) is measured; while it exceeds
    ``max_esa_rel``, the lowered layers with the highest measured sensitivity are raised one step and QAT runs
    again, at most ``rounds`` times. When the limit still does not hold, the stage says so in one line and the report's
    ``details.accuracy_control.met`` is false. A verdict closer to the limit than two standard errors is
@@ -56,6 +57,11 @@ class ValidationCheck(BaseModel):
 
     seed: int | None = 1
     n: int = Field(500, ge=8)
+    # the split's first image the check scores. None: right after the sensitivity's images when those come from
+    # the same split and seed (the default: both val, seed 1), else 0. The plan was chosen on the sensitivity's
+    # images, so a check that shares them scores the plan partly on its own training data: on run 4 of
+    # docs/mixed-precision.md the first 500 validation images said +0.1 %, 2,000 said +5.1 %.
+    first_image: int | None = Field(None, ge=0)
     # what max_esa_rel is measured against: ``input``, the model this stage receives (after any pruning: what
     # raising bits can win back), or ``float``, the recipe's float model (what the report's degradation and the
     # gate read). Both changes are recorded in every round either way.
@@ -130,11 +136,22 @@ class MixedPrecisionSettings(QatSettings):
             raise SettingError("param_bytes", str(exc)) from None
 
 
-def _images(ctx: StageContext, split: str, n: int, seed: int | None):
+def _images(ctx: StageContext, split: str, n: int, seed: int | None, offset: int = 0):
     from murso_edge.data.sources import open_dataset
     from murso_edge.sensitivity import load_images
 
-    return load_images(open_dataset("synthetic", split, ctx.meta, n, seed), ctx.pre, n)
+    return load_images(open_dataset("synthetic", split, ctx.meta, n, seed, offset=offset), ctx.pre, n)
+
+
+def validation_offset(check: ValidationCheck, sensitivity: dict[str, Any]) -> int:
+    """The first validation image the ``max_esa_rel`` check scores: ``first_image`` when set; otherwise the first
+    one after the images the sensitivity (so the plan) was measured on, when they are the same split and seed."""
+    if check.first_image is not None:
+        return check.first_image
+    sens = sensitivity.get("settings") or {}
+    if sens.get("split", "val") == "val" and sens.get("seed") == check.seed:
+        return int(sensitivity.get("n_images", sens.get("n", 0)))
+    return 0
 
 
 def _sensitivity(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> dict[str, Any]:
@@ -174,10 +191,11 @@ class _ValidationCheck:
     """The fake-quantized model's paired ESA change on the validation images against the stage's input model and
     against the recipe's float model; the two references are scored once, the candidate every round."""
 
-    def __init__(self, cfg: MixedPrecisionSettings, model, ctx: StageContext) -> None:
+    def __init__(self, cfg: MixedPrecisionSettings, model, ctx: StageContext, first_image: int = 0) -> None:
         from murso_edge.qat.prepare import deployable_float
 
-        self.images = _images(ctx, "val", cfg.validation.n, cfg.validation.seed)
+        self.first_image = first_image
+        self.images = _images(ctx, "val", cfg.validation.n, cfg.validation.seed, first_image)
         self.batch_size = cfg.sensitivity.batch_size
         self.reference = cfg.validation.reference
         self.base = {"input": _val_scores(deployable_float(model), self.images, self.batch_size)}
@@ -238,7 +256,7 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
             return StageOutcome(model=model, details=details, changed=False)
         change, every = None, None
         if cfg.max_esa_rel is not None:
-            check = check or _ValidationCheck(cfg, model, ctx)
+            check = check or _ValidationCheck(cfg, model, ctx, validation_offset(cfg.validation, result))
             change, every = check.changes(fq)
         rounds.append({"weight_bits": dict(weight_bits), "val": change, "val_vs": every, "images": details["images"]})
         met, conclusive = verdict(change, cfg.max_esa_rel)
@@ -274,7 +292,9 @@ def run_mixed(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> StageOut
         "sensitivity": {"n_images": result["n_images"], "file": cfg.sensitivity_file,
                         "reliability": result.get("reliability")},
         "accuracy_control": {"max_esa_rel": cfg.max_esa_rel, "met": met, "conclusive": conclusive,
-                             "validation": cfg.validation.model_dump(), "rounds": rounds},
+                             "validation": {**cfg.validation.model_dump(),
+                                            "first_image": None if check is None else check.first_image},
+                             "rounds": rounds},
     }  # fmt: skip
     scheme_rec = {"engine": "torchao PT2E QAT, QCDQ export (Clip-narrowed int8 containers)", **scheme.describe()}
     cand = Candidate(name, precision, path, scheme=scheme_rec, torch_metrics=torch_metrics)
