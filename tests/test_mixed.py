@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-import pydantic
 import onnxruntime as ort
+import pydantic
 import pytest
 import torch
 
@@ -485,7 +485,9 @@ def test_validation_images_follow_the_images_the_plan_was_chosen_on(stage_contex
     torch.manual_seed(0)
     model = MobileURSONet(bins=4, position_encoding="uv_logz").eval()
     ctx = stage_context(model)
-    cfg = MixedPrecisionSettings.model_validate({"param_bytes": 10**6, "images": 8, "batch_size": 4, "validation": {"n": 8}})
+    cfg = MixedPrecisionSettings.model_validate(
+        {"param_bytes": 10**6, "images": 8, "batch_size": 4, "validation": {"n": 8}}
+    )
     check = _ValidationCheck(cfg, model, ctx, validation_offset(cfg.validation, sens))
     pre = ctx.pre
     cam = Camera.speed().resized(pre.input_width, pre.input_height)
@@ -495,4 +497,3 @@ def test_validation_images_follow_the_images_the_plan_was_chosen_on(stage_contex
         np.testing.assert_array_equal(check.images.t[k], t)
     with pytest.raises(pydantic.ValidationError, match="first_image"):
         MixedPrecisionSettings.model_validate({"param_bytes": 10**6, "validation": {"first_image": -1}})
-
