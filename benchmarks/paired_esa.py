@@ -5,7 +5,8 @@ Used for recipes/int8-armv7.yaml (symmetric int8 activations, what ncnn carries)
 
     nice python benchmarks/paired_esa.py out/int8/model_int8.onnx out/int8-armv7/model_int8.onnx 2000
 
-A fourth argument picks another split (``val`` to compare fine-tuning variants without touching the test images).
+A fourth argument picks another split (``val`` to compare fine-tuning variants without touching the test images),
+a fifth the split's first image (``256``: the validation images after a mixed_precision sensitivity's 256).
 """
 
 from __future__ import annotations
@@ -23,8 +24,9 @@ from murso_edge.runtime.ort import OrtPosePredictor
 def main() -> None:
     a, b, n = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
     split = sys.argv[4] if len(sys.argv) > 4 else "test"
+    first = int(sys.argv[5]) if len(sys.argv) > 5 else 0
     pa, pb = OrtPosePredictor(a, threads=1), OrtPosePredictor(b, threads=1)
-    data = open_dataset("synthetic", split, pa.meta, n)
+    data = open_dataset("synthetic", split, pa.meta, n, offset=first)
     ra, _ = evaluate_predictor(pa, data, pa.meta.preprocessing, 50)
     rb, _ = evaluate_predictor(pb, data, pb.meta.preprocessing, 50)
     sa, sb = ra["per_image"]["score"], rb["per_image"]["score"]
@@ -33,6 +35,8 @@ def main() -> None:
             {
                 "a": str(a),
                 "b": str(b),
+                "split": split,
+                "first_image": first,
                 "n_images": ra["n_images"],
                 "esa_a": ra["esa"],
                 "esa_b": rb["esa"],
