@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from murso_edge.data.sources import open_dataset
-from murso_edge.metrics.esa import esa_score
+from murso_edge.mixed.stage import per_image_scores
 from murso_edge.model.checkpoint import load_checkpoint
 from murso_edge.qat.prepare import deployable_float
 from murso_edge.sensitivity import load_images, paired, quantize_weight
@@ -45,22 +45,12 @@ def quantize_mse(w: torch.Tensor, bits: int) -> torch.Tensor:
     return best.view_as(w)
 
 
-def scores(model, images, batch: int = 50) -> np.ndarray:
-    qs, ts = [], []
-    with torch.no_grad():
-        for i in range(0, len(images.x), batch):
-            q, t = model.predict(torch.from_numpy(images.x[i : i + batch]))
-            qs.append(q.numpy())
-            ts.append(t.numpy())
-    return esa_score(images.q, images.t, np.concatenate(qs), np.concatenate(ts))["per_image"]["score"]
-
-
 def main(path: str, n: int, bits: list[int]) -> None:
     torch.set_num_threads(1)
     model, meta = load_checkpoint(path)
     float_model = deployable_float(model).eval()
     images = load_images(open_dataset("synthetic", "val", meta, n, 1), meta.preprocessing, n)
-    base = scores(float_model, images)
+    base = per_image_scores(float_model, images, 50)
     print(f"float ESA {base.mean():.5f} on {n} validation images (seed 1)")
     for b in bits:
         for rule, fn in (("max-abs", quantize_weight), ("mse-clip", quantize_mse)):
@@ -69,7 +59,7 @@ def main(path: str, n: int, bits: list[int]) -> None:
                 for mod in m.modules():
                     if isinstance(mod, (torch.nn.Conv2d, torch.nn.Linear)):
                         mod.weight.copy_(fn(mod.weight, b))
-            p = paired(base, scores(m, images))
+            p = paired(base, per_image_scores(m, images, 50))
             print(f"W{b} {rule:8s}: {100 * p['esa_rel']:+.2f} % +/- {100 * p['esa_rel_se']:.2f}", flush=True)
 
 

@@ -442,7 +442,7 @@ def test_validation_check_measures_against_the_input_and_the_float_model(stage_c
     (computed here from the two models' per-image scores); ``reference`` picks which one the verdict reads."""
     import copy
 
-    from murso_edge.mixed.stage import MixedPrecisionSettings, _val_scores, _ValidationCheck
+    from murso_edge.mixed.stage import MixedPrecisionSettings, _ValidationCheck, per_image_scores
     from murso_edge.model import MobileURSONet
     from murso_edge.qat.prepare import deployable_float
 
@@ -459,8 +459,8 @@ def test_validation_check_measures_against_the_input_and_the_float_model(stage_c
         check = _ValidationCheck(cfg, received, ctx)
         chosen, every = check.changes(deployable_float(float_model))
         assert every["float"]["esa_rel"] == 0.0 and every["float"]["n"] == 8
-        s_float = _val_scores(deployable_float(float_model), check.images, 8)
-        s_input = _val_scores(deployable_float(received), check.images, 8)
+        s_float = per_image_scores(deployable_float(float_model), check.images, 8)
+        s_input = per_image_scores(deployable_float(received), check.images, 8)
         assert every["input"]["esa_rel"] == pytest.approx((s_float - s_input).mean() / s_input.mean())
         assert abs(every["input"]["esa_rel"]) > 1e-4
         assert chosen == every[reference]

@@ -174,7 +174,7 @@ def _sensitivity(cfg: MixedPrecisionSettings, model, ctx: StageContext) -> dict[
     return result
 
 
-def _val_scores(m, images, batch_size: int) -> np.ndarray:
+def per_image_scores(m, images, batch_size: int) -> np.ndarray:
     """Per-image ESA scores of ``m`` (a model with ``predict``) on the validation images."""
     from murso_edge.metrics.esa import esa_score
 
@@ -198,9 +198,9 @@ class _ValidationCheck:
         self.images = _images(ctx, "val", cfg.validation.n, cfg.validation.seed, first_image)
         self.batch_size = cfg.sensitivity.batch_size
         self.reference = cfg.validation.reference
-        self.base = {"input": _val_scores(deployable_float(model), self.images, self.batch_size)}
+        self.base = {"input": per_image_scores(deployable_float(model), self.images, self.batch_size)}
         if ctx.baseline is not None:
-            self.base["float"] = _val_scores(deployable_float(ctx.baseline), self.images, self.batch_size)
+            self.base["float"] = per_image_scores(deployable_float(ctx.baseline), self.images, self.batch_size)
         elif self.reference == "float":
             raise UserError("field 'validation.reference': float needs the recipe's float model, which is absent")
 
@@ -208,7 +208,7 @@ class _ValidationCheck:
         """(the change max_esa_rel is checked on, {reference: change} for every reference)."""
         from murso_edge.sensitivity import paired
 
-        new = _val_scores(fq, self.images, self.batch_size)
+        new = per_image_scores(fq, self.images, self.batch_size)
         every = {ref: paired(base, new) for ref, base in self.base.items()}
         return every[self.reference], every
 
