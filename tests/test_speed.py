@@ -114,3 +114,19 @@ def test_submission_csv(tmp_path):
     write_submission(tmp_path / "sub.csv", ["a.jpg"], np.array([[1.0, 0, 0, 0]]), np.array([[0.1, 0.2, 9.0]]))
     rows = list(csv.reader((tmp_path / "sub.csv").open()))
     assert rows[0][0] == "a.jpg" and len(rows[0]) == 8 and float(rows[0][7]) == 9.0
+
+
+def test_open_dataset_offset_skips_images_of_a_speed_folder(speed_root):
+    """``open_dataset(..., offset=k)`` on a SPEED folder starts at its k-th image, as on a synthetic split (the
+    mixed_precision check skips the images its plan was chosen on); past the end it is empty, not an error."""
+    from murso_edge.data.sources import open_dataset
+    from murso_edge.model.checkpoint import CheckpointMeta
+
+    ref = SyntheticDataset(5, 6, Camera.speed().resized(192, 120))
+    meta = CheckpointMeta()
+    part = open_dataset(str(speed_root), "train", meta, 3, offset=2)
+    assert len(part) == 3
+    for k in range(3):
+        assert np.allclose(part[k].q, ref[2 + k].q) and np.allclose(part[k].t, ref[2 + k].t)
+    assert len(open_dataset(str(speed_root), "train", meta, 4, offset=4)) == 2
+    assert len(open_dataset(str(speed_root), "train", meta, 3, offset=9)) == 0
