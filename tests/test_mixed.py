@@ -479,7 +479,11 @@ def test_validation_images_follow_the_images_the_plan_was_chosen_on(stage_contex
     sens = {"n_images": 8, "settings": {"split": "val", "seed": 1, "n": 8}}
     assert validation_offset(ValidationCheck(), sens) == 8
     assert validation_offset(ValidationCheck(seed=5), sens) == 0
-    assert validation_offset(ValidationCheck(), {**sens, "settings": {"split": "train", "seed": 1}}) == 0
+    assert validation_offset(ValidationCheck(), {**sens, "settings": {"split": "train", "seed": 2}}) == 0
+    # the images depend on the seed alone: "train" rendered from seed 1 *is* the check's images; seed None: the split's
+    assert validation_offset(ValidationCheck(), {**sens, "settings": {"split": "train", "seed": 1}}) == 8
+    assert validation_offset(ValidationCheck(), {**sens, "settings": {"split": "val", "seed": None}}) == 8
+    assert validation_offset(ValidationCheck(seed=None), {**sens, "settings": {"split": "test", "seed": None}}) == 0
     assert validation_offset(ValidationCheck(first_image=3), sens) == 3
 
     torch.manual_seed(0)

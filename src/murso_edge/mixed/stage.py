@@ -146,10 +146,16 @@ def _images(ctx: StageContext, split: str, n: int, seed: int | None, offset: int
 def validation_offset(check: ValidationCheck, sensitivity: dict[str, Any]) -> int:
     """The first validation image the ``max_esa_rel`` check scores: ``first_image`` when set; otherwise the first
     one after the images the sensitivity (so the plan) was measured on, when they are the same split and seed."""
+    from murso_edge.data.synthetic import SPLIT_SEEDS
+
     if check.first_image is not None:
         return check.first_image
     sens = sensitivity.get("settings") or {}
-    if sens.get("split", "val") == "val" and sens.get("seed") == check.seed:
+
+    def rendered_from(split: object, seed: object) -> object:  # a synthetic split's images depend on its seed only
+        return SPLIT_SEEDS.get(str(split)) if seed is None else seed
+
+    if rendered_from(sens.get("split", "val"), sens.get("seed")) == rendered_from("val", check.seed):
         return int(sensitivity.get("n_images", sens.get("n", 0)))
     return 0
 
