@@ -58,7 +58,7 @@ class ValidationCheck(BaseModel):
     seed: int | None = 1
     n: int = Field(500, ge=8)
     # the split's first image the check scores. None: right after the sensitivity's images when those come from
-    # the same split and seed (the default: both val, seed 1), else 0. The plan was chosen on the sensitivity's
+    # the same seed (the default: both val, seed 1), else 0. The plan was chosen on the sensitivity's
     # images, so a check that shares them scores the plan partly on its own training data: on run 4 of
     # docs/mixed-precision.md the first 500 validation images said +0.1 %, 2,000 said +5.1 %.
     first_image: int | None = Field(None, ge=0)
@@ -145,7 +145,7 @@ def _images(ctx: StageContext, split: str, n: int, seed: int | None, offset: int
 
 def validation_offset(check: ValidationCheck, sensitivity: dict[str, Any]) -> int:
     """The first validation image the ``max_esa_rel`` check scores: ``first_image`` when set; otherwise the first
-    one after the images the sensitivity (so the plan) was measured on, when they are the same split and seed."""
+    one after the images the sensitivity (so the plan) was measured on, when they are rendered from the same seed."""
     from murso_edge.data.synthetic import SPLIT_SEEDS
 
     if check.first_image is not None:
