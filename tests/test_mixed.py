@@ -468,8 +468,9 @@ def test_validation_check_measures_against_the_input_and_the_float_model(stage_c
 
 def test_validation_images_follow_the_images_the_plan_was_chosen_on(stage_context):
     """The max_esa_rel check scores images the sensitivity did not (the plan was chosen on those): with both on
-    the validation split and seed, it starts where the sensitivity's images end; on another seed, or when
-    ``first_image`` is set, where it is told. Compared with images rendered directly by index."""
+    images of the same seed (a synthetic split's images depend on its seed alone), it starts where the
+    sensitivity's images end; on another seed at 0, and where ``first_image`` says when it is set. Compared with
+    labels rendered directly by index."""
     from murso_edge.data.geometry import Camera
     from murso_edge.data.sources import scene_of
     from murso_edge.data.synthetic import render_sample
